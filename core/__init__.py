@@ -1,0 +1,1 @@
+"""bpy-free core: volume I/O, model, trainer, asset format, evaluator, renderer, CLI."""
