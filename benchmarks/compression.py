@@ -1,0 +1,203 @@
+"""fV-SRN against the baselines at equal compression ratio.
+
+    python benchmarks/compression.py [--volumes engine bonsai ...] [--ratios 30 100 300]
+        [--time-limit 300] [--out benchmarks/results] [--baselines-only] [--methods ...]
+
+For every volume and target ratio each method gets the same byte budget, voxel bytes of the
+source in its own dtype / ratio, and is scored with the same PSNR (baselines.psnr) on its
+reconstruction at voxel centres; fV-SRN is scored on its asset as saved, decoded by the numpy
+evaluator. Prints a markdown table and writes results.md, results.json and results.png.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from baselines import BASELINES, BudgetUnreachable, psnr
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_DATA = REPO / ".." / "shared" / "data" / "volumes"
+DEFAULT_VOLUMES = ["engine", "bonsai", "heptane", "mni152_2009", "hydrogen", "cth_pressure"]
+FVSRN = "fv-srn"
+
+
+def find_volume(data_dir: Path, name: str) -> Path:
+    """The raw file NAME_XxYxZ_DTYPE.raw for a short name such as 'engine'."""
+    matches = sorted(p for p in data_dir.glob(f"{name}_*x*x*_*.raw")
+                     if p.stem[len(name) + 1:].count("_") == 1)
+    if not matches:
+        sys.exit(f"error: no volume named {name!r} in {data_dir}")
+    return matches[0]
+
+
+def load_volume(path: Path):
+    """A neuvol Volume; read_volume when the codec's reader is there, else the raw name's layout."""
+    try:
+        from neuvol.core.volume_io import read_volume
+    except ImportError:
+        from neuvol.core.volume import Volume
+
+        dims, dtype = path.stem.rsplit("_", 2)[1:]
+        x, y, z = (int(v) for v in dims.split("x"))
+        return Volume(data=np.fromfile(path, dtype=np.dtype(dtype)).reshape(z, y, x), source=str(path))
+    return read_volume(str(path))
+
+
+def run_fvsrn(volume, ratio: float, time_limit: float) -> dict:
+    from neuvol.core.asset import load_asset_bytes
+    from neuvol.core.compress import CompressSettings, compress
+    from neuvol.core.evaluator import decode
+
+    start = time.perf_counter()
+    result = compress(volume, CompressSettings(ratio=ratio, time_limit=time_limit, seed=0))
+    seconds = time.perf_counter() - start
+    recon = decode(load_asset_bytes(result.asset_bytes))
+    return {
+        "nbytes": len(result.asset_bytes),
+        "psnr_db": psnr(volume.data, recon),
+        "seconds": seconds,
+        "detail": f"{result.epochs} epochs, {result.train_seconds:.0f} s training",
+        "codec_psnr_db": result.psnr_db,
+        "codec_ratio": result.ratio,
+    }
+
+
+def run_baseline(name: str, data: np.ndarray, target_bytes: int) -> dict:
+    start = time.perf_counter()
+    result = BASELINES[name].run(data, target_bytes)
+    seconds = time.perf_counter() - start
+    if result.recon.shape != data.shape or result.nbytes > target_bytes:
+        raise AssertionError(f"{name} broke its contract: {result.nbytes} bytes for {target_bytes}")
+    return {"nbytes": result.nbytes, "psnr_db": psnr(data, result.recon), "seconds": seconds,
+            "detail": result.detail}
+
+
+def markdown_table(rows: list[dict]) -> str:
+    lines = ["| volume | target ratio | method | ratio | PSNR dB | seconds | detail |",
+             "|---|---:|---|---:|---:|---:|---|"]
+    for r in rows:
+        if r.get("nbytes") is None:
+            lines.append(f"| {r['volume']} | 1:{r['target_ratio']:g} | {r['method']} | – | – | – | {r['detail']} |")
+        else:
+            lines.append(f"| {r['volume']} | 1:{r['target_ratio']:g} | {r['method']} | 1:{r['ratio']:.1f} "
+                         f"| {r['psnr_db']:.2f} | {r['seconds']:.1f} | {r['detail']} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_atomic(path: Path, payload: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(payload)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+    volumes = list(dict.fromkeys(r["volume"] for r in rows))
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    cols = min(3, len(volumes))
+    nrows = math.ceil(len(volumes) / cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(5 * cols, 4 * nrows), squeeze=False)
+    for ax, vol in zip(axes.flat, volumes):
+        for method in methods:
+            pts = sorted((r["ratio"], r["psnr_db"]) for r in rows
+                         if r["volume"] == vol and r["method"] == method and r.get("nbytes") is not None)
+            if pts:
+                ax.plot(*zip(*pts), marker="o", label=method)
+        ax.set_xscale("log")
+        # Ticks at the target ratios: achieved ratios sit within a few % of them, where the
+        # default log ticks would be unreadable.
+        ratios = [r["ratio"] for r in rows if r["volume"] == vol and r.get("nbytes") is not None]
+        if ratios:
+            ax.set_xlim(min(ratios) / 1.3, max(ratios) * 1.3)
+        ax.set_xticks(sorted({r["target_ratio"] for r in rows if r["volume"] == vol}))
+        ax.xaxis.set_major_formatter(ScalarFormatter())
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_title(vol)
+        ax.set_xlabel("compression ratio (1:x)")
+        ax.set_ylabel("PSNR [dB]")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    for ax in list(axes.flat)[len(volumes):]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+    finally:
+        plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--volumes", nargs="+", default=DEFAULT_VOLUMES)
+    parser.add_argument("--ratios", nargs="+", type=float, default=[30.0, 100.0, 300.0])
+    parser.add_argument("--time-limit", type=float, default=300.0, help="seconds per fV-SRN run")
+    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    parser.add_argument("--baselines-only", action="store_true", help="skip fV-SRN")
+    parser.add_argument("--methods", nargs="+", choices=[FVSRN, *BASELINES],
+                        help="subset of methods (default: all)")
+    args = parser.parse_args(argv)
+
+    methods = args.methods or [FVSRN, *BASELINES]
+    if args.baselines_only:
+        methods = [m for m in methods if m != FVSRN]
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    rows: list[dict] = []
+    for name in args.volumes:
+        volume = load_volume(find_volume(args.data, name))
+        data = volume.data
+        for ratio in args.ratios:
+            target = int(volume.nbytes // ratio)
+            for method in methods:
+                row = {"volume": name, "shape_zyx": list(data.shape), "dtype": str(data.dtype),
+                       "source_bytes": int(volume.nbytes), "target_ratio": ratio,
+                       "target_bytes": target, "method": method}
+                if method != FVSRN and ratio > BASELINES[method].max_ratio:
+                    continue
+                try:
+                    if method == FVSRN:
+                        row.update(run_fvsrn(volume, ratio, args.time_limit))
+                    else:
+                        row.update(run_baseline(method, data, target))
+                    row["ratio"] = volume.nbytes / row["nbytes"]
+                except BudgetUnreachable as exc:
+                    row.update(nbytes=None, detail=f"unreachable: {exc}")
+                rows.append(row)
+                print(markdown_table([row]).splitlines()[-1], flush=True)
+
+    table = markdown_table(rows)
+    print()
+    print(table, end="")
+    write_atomic(args.out / "results.md", table.encode())
+    write_atomic(args.out / "results.json", (json.dumps(rows, indent=1) + "\n").encode())
+    plot(rows, args.out / "results.png")
+    print(f"\nwrote {args.out / 'results.md'}, results.json, results.png")
+
+
+if __name__ == "__main__":
+    main()
