@@ -1,9 +1,45 @@
-"""Everything that touches bpy lives in this package."""
+"""Everything that touches bpy lives in this package; `register()` wires it into Blender.
+
+Submodules are imported inside register() so that `import neuvol` (and the bpy-free
+`addon.training`) stays cheap outside Blender, and core is only imported when an operator runs.
+"""
+from __future__ import annotations
+
+_registered: list = []
+
+
+def _modules():
+    from . import ops_compress, ops_decode, ops_import, ops_render, preferences, properties, ui
+
+    return (preferences, properties, ops_import, ops_compress, ops_decode, ops_render, ui)
 
 
 def register() -> None:
-    pass
+    import bpy
+
+    from . import ops_compress, ops_import, overlay, properties, storage
+
+    for module in _modules():
+        for cls in module.CLASSES:
+            bpy.utils.register_class(cls)
+            _registered.append(cls)
+    properties.register_properties()
+    storage.register_handlers()
+    overlay.register_overlay()
+    bpy.types.TOPBAR_MT_file_import.append(ops_import.menu_import)
+    bpy.types.STATUSBAR_HT_header.append(ops_compress.draw_status)
 
 
 def unregister() -> None:
-    pass
+    import bpy
+
+    from . import ops_compress, ops_import, overlay, properties, storage
+
+    bpy.types.STATUSBAR_HT_header.remove(ops_compress.draw_status)
+    bpy.types.TOPBAR_MT_file_import.remove(ops_import.menu_import)
+    ops_compress.kill_all()
+    overlay.unregister_overlay()
+    storage.unregister_handlers()
+    properties.unregister_properties()
+    while _registered:
+        bpy.utils.unregister_class(_registered.pop())

@@ -1,0 +1,70 @@
+"""Creating the Blender objects of a neural volume: the Empty that carries it, the native Volume
+objects that show the original and the decoded grid, and its transfer-function texture."""
+from __future__ import annotations
+
+import bpy
+import numpy as np
+from mathutils import Matrix
+
+from .placement import UNIT_TO_CUBE, object_matrix
+
+
+def link(context, obj) -> None:
+    collection = context.collection if context.collection is not None else context.scene.collection
+    collection.objects.link(obj)
+
+
+def create_neural_object(context, name: str, normalised_to_world: np.ndarray):
+    """An Empty drawn as the volume's box, active and selected, with a default transfer function."""
+    obj = bpy.data.objects.new(name, None)
+    obj.empty_display_type = "CUBE"
+    obj.empty_display_size = 1.0
+    obj.matrix_world = Matrix(object_matrix(normalised_to_world).tolist())
+    obj.neuvol.is_neural = True
+    obj.neuvol.transfer_function = default_transfer_function(name)
+    link(context, obj)
+    for other in context.view_layer.objects:
+        other.select_set(False)
+    obj.select_set(True)
+    context.view_layer.objects.active = obj
+    return obj
+
+
+def default_transfer_function(name: str):
+    """A BLEND texture whose color ramp is the TF: transparent black to opaque white."""
+    tex = bpy.data.textures.new(f"{name} TF", "BLEND")
+    tex.use_color_ramp = True
+    ramp = tex.color_ramp
+    ramp.elements[0].position = 0.0
+    ramp.elements[0].color = (0.0, 0.0, 0.0, 0.0)
+    ramp.elements[1].position = 1.0
+    ramp.elements[1].color = (1.0, 1.0, 1.0, 1.0)
+    return tex
+
+
+def native_volume_object(context, name: str, vdb_path: str, parent, in_unit_box: bool):
+    """A native Volume object showing `vdb_path`, parented to the neural-volume Empty.
+
+    in_unit_box: the VDB's transform maps into the normalised box [0, 1]^3 (files we write); else
+    the VDB carries world coordinates (the user's own file) and keeps them at creation time.
+    """
+    volume = bpy.data.volumes.new(name)
+    volume.filepath = vdb_path
+    obj = bpy.data.objects.new(name, volume)
+    link(context, obj)
+    obj.parent = parent
+    if in_unit_box:
+        obj.matrix_parent_inverse = Matrix.Identity(4)
+        obj.matrix_basis = Matrix(UNIT_TO_CUBE.tolist())
+    else:
+        obj.matrix_parent_inverse = parent.matrix_world.inverted()
+        obj.matrix_basis = Matrix.Identity(4)
+    return obj
+
+
+def active_neural_object(context):
+    """The active object if it is a neural volume (its children are accepted too)."""
+    obj = context.active_object
+    while obj is not None and not obj.neuvol.is_neural:
+        obj = obj.parent
+    return obj

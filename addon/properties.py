@@ -1,0 +1,101 @@
+"""Properties of a neural-volume object (`object.neuvol`).
+
+A neural-volume object is an Empty drawn as a cube; its local cube [-1, 1]^3 is the volume's
+normalised box [0, 1]^3 (see `placement.py`), so moving, rotating or scaling it moves the volume.
+The asset itself is either the file at `asset_path` (`//` = next to the .blend) or, when embedded,
+the bytes in the object's ID property `neuvol_asset` (see `storage.py`).
+"""
+from __future__ import annotations
+
+import bpy
+
+DTYPES = [(d, d, f"{d} voxels") for d in ("uint8", "uint16", "int16", "float32", "float64")]
+
+
+def _redraw(self, context):
+    from . import overlay
+
+    overlay.invalidate()
+
+
+class NeuvolObjectSettings(bpy.types.PropertyGroup):
+    is_neural: bpy.props.BoolProperty(name="Neural Volume", default=False)
+
+    # Where the original came from (what `compress` trains on).
+    source_path: bpy.props.StringProperty(name="Source", subtype="FILE_PATH",
+                                          description="Original volume file (.raw, .npy or .vdb)")
+    source_grid: bpy.props.StringProperty(name="Grid", description="VDB grid that is compressed")
+    source_dims: bpy.props.IntVectorProperty(name="Dimensions", size=3, min=1, default=(1, 1, 1),
+                                             description="Voxels in x, y, z")
+    source_dtype: bpy.props.EnumProperty(name="Type", items=DTYPES, default="uint8")
+    original: bpy.props.PointerProperty(name="Original", type=bpy.types.Object,
+                                        description="Native Volume object showing the original")
+    decoded: bpy.props.PointerProperty(name="Decoded", type=bpy.types.Object,
+                                       description="Native Volume object decoded from the asset")
+
+    # The asset.
+    asset_path: bpy.props.StringProperty(name="Asset", subtype="FILE_PATH",
+                                         description="The .nvol file; '//' is the .blend's folder")
+    embed: bpy.props.BoolProperty(name="Embed in .blend", default=False,
+                                  description="Keep a copy of the asset inside the .blend so it travels alone")
+
+    # Compression settings.
+    ratio: bpy.props.FloatProperty(name="Ratio", default=100.0, min=1.0, soft_max=1000.0,
+                                   description="Target compression ratio (source voxel bytes / asset bytes)")
+    max_bytes: bpy.props.IntProperty(name="Max Bytes", default=0, min=0, subtype="UNSIGNED",
+                                     description="Upper bound on the asset size; 0 = no bound")
+    time_limit: bpy.props.FloatProperty(name="Time Limit", default=60.0, min=1.0, unit="TIME_ABSOLUTE",
+                                        description="Training time in seconds")
+    device: bpy.props.EnumProperty(name="Device", default="auto",
+                                   items=[("auto", "Auto", "CUDA when available, else CPU"),
+                                          ("cpu", "CPU", ""), ("cuda", "CUDA", "")])
+
+    # Training state and results (shown in the panel).
+    training: bpy.props.BoolProperty(name="Training", default=False)
+    progress: bpy.props.FloatProperty(name="Progress", default=0.0, min=0.0, max=1.0, subtype="FACTOR")
+    status: bpy.props.StringProperty(name="Status")
+    psnr_db: bpy.props.FloatProperty(name="PSNR", default=0.0, precision=2)
+    achieved_ratio: bpy.props.FloatProperty(name="Achieved Ratio", default=0.0, precision=1)
+    asset_bytes: bpy.props.IntProperty(name="Asset Bytes", default=0, min=0)
+    original_bytes: bpy.props.FloatProperty(name="Original Bytes", default=0.0, min=0.0)  # may exceed 2^31
+    train_seconds: bpy.props.FloatProperty(name="Training Time", default=0.0)
+
+    # Look.
+    transfer_function: bpy.props.PointerProperty(name="Transfer Function", type=bpy.types.Texture,
+                                                 description="Texture whose color ramp maps density to color and opacity",
+                                                 update=_redraw)
+    mode: bpy.props.EnumProperty(name="Mode", default="dvr", update=_redraw,
+                                 items=[("dvr", "DVR", "Direct volume rendering"),
+                                        ("iso", "Iso", "First iso-surface hit")])
+    density_scale: bpy.props.FloatProperty(name="Density Scale", default=1.0, min=0.0, soft_max=10.0,
+                                           description="Multiplies the transfer function's opacity",
+                                           update=_redraw)
+    step_size: bpy.props.FloatProperty(name="Step", default=0.5, min=0.05, soft_max=4.0,
+                                       description="Ray-marching step in voxels", update=_redraw)
+    iso_value: bpy.props.FloatProperty(name="Iso Value", default=0.5, min=0.0, max=1.0, update=_redraw)
+    shading: bpy.props.BoolProperty(name="Shading", default=False, update=_redraw,
+                                    description="Head-light shading in DVR mode")
+    show_overlay: bpy.props.BoolProperty(name="Viewport Preview", default=False, update=_redraw,
+                                         description="Ray-march the asset in the 3D viewport")
+
+    # Decode/render outputs.
+    decode_resolution: bpy.props.IntVectorProperty(name="Resolution", size=3, min=0, default=(0, 0, 0),
+                                                   description="Voxels of the decoded VDB; 0 = the source's")
+
+
+class NeuvolSceneSettings(bpy.types.PropertyGroup):
+    exr_path: bpy.props.StringProperty(name="EXR", subtype="FILE_PATH",
+                                       description="Also write the neural render (RGBA + depth) here; empty = don't")
+
+
+CLASSES = (NeuvolObjectSettings, NeuvolSceneSettings)
+
+
+def register_properties() -> None:
+    bpy.types.Object.neuvol = bpy.props.PointerProperty(type=NeuvolObjectSettings)
+    bpy.types.Scene.neuvol = bpy.props.PointerProperty(type=NeuvolSceneSettings)
+
+
+def unregister_properties() -> None:
+    del bpy.types.Object.neuvol
+    del bpy.types.Scene.neuvol

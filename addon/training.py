@@ -1,0 +1,214 @@
+"""Training in a separate process, watched from Blender without blocking it.
+
+Training needs PyTorch, which Blender's Python usually lacks, and takes minutes; so it runs as
+`python -m neuvol.core.cli compress ... --progress jsonl` in whichever Python has torch. That
+process prints one JSON object per line; SIGINT/SIGTERM make it stop early, save the best model
+so far and still print its final "done" line. Nothing here imports bpy: the modal operator and
+the blocking `execute` both drive a `TrainingJob` by calling `poll()`.
+"""
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+# Runs the CLI with the package name `neuvol` bound to the extension's own directory, whatever
+# that directory is called and whatever package name Blender gave it (`bl_ext.<repo>.neuvol`).
+BOOTSTRAP = (
+    "import importlib.util, runpy, sys\n"
+    "root = sys.argv[1]\n"
+    "spec = importlib.util.spec_from_file_location('neuvol', root + '/__init__.py',"
+    " submodule_search_locations=[root])\n"
+    "module = importlib.util.module_from_spec(spec)\n"
+    "sys.modules['neuvol'] = module\n"
+    "spec.loader.exec_module(module)\n"
+    "sys.argv = ['neuvol'] + sys.argv[2:]\n"
+    "runpy.run_module('neuvol.core.cli', run_name='__main__', alter_sys=True)\n"
+)
+
+
+def cli_command(python: str, root: str | os.PathLike, args: list[str]) -> list[str]:
+    """argv that runs `neuvol.core.cli ARGS` from the package at `root` in `python`."""
+    return [python, "-c", BOOTSTRAP, str(Path(root).resolve()), *args]
+
+
+def compress_args(source: str, output: str, ratio: float, time_limit: float, device: str,
+                  max_bytes: int = 0, grid: str = "") -> list[str]:
+    """CLI arguments for one compression run with JSON-lines progress."""
+    args = ["compress", source, "-o", output, "--ratio", f"{ratio:g}", "--time-limit", f"{time_limit:g}",
+            "--device", device, "--progress", "jsonl"]
+    if max_bytes > 0:
+        args += ["--max-bytes", str(int(max_bytes))]
+    if grid:
+        args += ["--grid", grid]
+    return args
+
+
+def parse_event(line: str) -> dict | None:
+    """The JSON event on one stdout line, or None for anything else (stray prints, blank lines)."""
+    line = line.strip()
+    if not line.startswith("{"):
+        return None
+    try:
+        event = json.loads(line)
+    except json.JSONDecodeError:
+        return None
+    return event if isinstance(event, dict) and "event" in event else None
+
+
+def format_progress(event: dict) -> str:
+    """One status line for a progress event: epoch, PSNR and time left."""
+    parts = [f"epoch {event.get('epoch', 0)}/{event.get('epochs', 0)}"]
+    if event.get("psnr_db") is not None:
+        parts.append(f"{float(event['psnr_db']):.1f} dB")
+    if event.get("eta_s") is not None:
+        parts.append(f"ETA {format_seconds(float(event['eta_s']))}")
+    return " · ".join(parts)
+
+
+def format_seconds(seconds: float) -> str:
+    seconds = max(0.0, seconds)
+    if seconds < 60:
+        return f"{seconds:.0f} s"
+    minutes, secs = divmod(int(round(seconds)), 60)
+    return f"{minutes} min {secs:02d} s"
+
+
+@dataclass
+class TrainingJob:
+    """One running training process and what it has reported so far.
+
+    Reader threads move stdout lines into a queue and collect stderr, so `poll()` never blocks
+    and a chatty child never stalls on a full pipe.
+    """
+
+    command: list[str]
+    env: dict[str, str] | None = None
+    fraction: float = 0.0
+    status: str = "starting"
+    last_progress: dict | None = None
+    result: dict | None = None
+    error: str | None = None
+    cancelled: bool = False
+    _process: subprocess.Popen | None = field(default=None, repr=False)
+    _lines: queue.Queue = field(default_factory=queue.Queue, repr=False)
+    _stderr: list[str] = field(default_factory=list, repr=False)
+    _threads: list[threading.Thread] = field(default_factory=list, repr=False)
+
+    def start(self) -> "TrainingJob":
+        kwargs = {}
+        if os.name == "nt":
+            kwargs["creationflags"] = subprocess.CREATE_NEW_PROCESS_GROUP
+        self._process = subprocess.Popen(
+            self.command, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            text=True, encoding="utf-8", errors="replace", bufsize=1, env=self.env, **kwargs)
+        for stream, sink in ((self._process.stdout, self._lines.put), (self._process.stderr, self._stderr.append)):
+            thread = threading.Thread(target=_pump, args=(stream, sink), daemon=True)
+            thread.start()
+            self._threads.append(thread)
+        return self
+
+    @property
+    def running(self) -> bool:
+        return self.result is None and self.error is None
+
+    def poll(self) -> list[dict]:
+        """Take in what the process printed since the last call; return the new events."""
+        exited = self._process is not None and self._process.poll() is not None
+        if exited:
+            for thread in self._threads:
+                thread.join(timeout=5)
+        events = []
+        while True:
+            try:
+                line = self._lines.get_nowait()
+            except queue.Empty:
+                break
+            event = parse_event(line)
+            if event is not None:
+                events.append(event)
+                self._apply(event)
+        if exited and self.running:
+            self.error = self._failure_message()
+        return events
+
+    def cancel(self) -> None:
+        """Ask the process to stop early; it saves its best model and still reports "done"."""
+        if self._process is None or self._process.poll() is not None:
+            return
+        self.cancelled = True
+        self.status = "stopping (keeping the best model so far)"
+        if os.name == "nt":
+            self._process.send_signal(signal.CTRL_BREAK_EVENT)
+        else:
+            self._process.send_signal(signal.SIGINT)
+
+    def kill(self) -> None:
+        """Stop without waiting for a save (Blender is closing or the add-on is unregistered)."""
+        if self._process is not None and self._process.poll() is None:
+            self._process.kill()
+            self._process.wait(timeout=10)
+
+    def wait(self, interval: float = 0.1, on_progress=None) -> dict:
+        """Block until done (the operator's `execute`); returns the "done" event or raises."""
+        while self.running:
+            for event in self.poll():
+                if on_progress is not None and event.get("event") == "progress":
+                    on_progress(self)
+            if self.running:
+                try:
+                    self._process.wait(timeout=interval)
+                except subprocess.TimeoutExpired:
+                    pass
+        if self.error is not None:
+            raise TrainingError(self.error)
+        return self.result
+
+    def _apply(self, event: dict) -> None:
+        kind = event.get("event")
+        if kind == "progress":
+            self.last_progress = event
+            self.fraction = min(1.0, max(0.0, float(event.get("fraction", 0.0))))
+            self.status = format_progress(event)
+        elif kind == "done":
+            self.result = event
+            self.fraction = 1.0
+            self.status = "done"
+
+    def _failure_message(self) -> str:
+        code = self._process.returncode
+        lines = [line.strip() for line in self._stderr if line.strip()]
+        user = [line for line in lines if line.startswith("neuvol: error:")]
+        if user:
+            return user[-1].removeprefix("neuvol: error:").strip()
+        tail = lines[-1] if lines else "no output"
+        return f"training process exited with status {code} without finishing: {tail}"
+
+
+class TrainingError(Exception):
+    """The training process failed; the message is the one line to show the user."""
+
+
+def _pump(stream, sink) -> None:
+    for line in stream:
+        sink(line)
+    stream.close()
+
+
+def python_has_torch(python: str) -> bool:
+    """Whether `import torch` works in that Python (run in a child so a broken torch can't crash us)."""
+    if Path(python).resolve() == Path(sys.executable).resolve():
+        import importlib.util
+
+        return importlib.util.find_spec("torch") is not None
+    try:
+        done = subprocess.run([python, "-c", "import torch"], capture_output=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return done.returncode == 0

@@ -1,0 +1,126 @@
+"""The "Neural Volume" tab in the 3D viewport sidebar."""
+from __future__ import annotations
+
+import bpy
+
+from .objects import active_neural_object
+from .ops_compress import JOBS
+from .storage import embedded_bytes
+
+
+class NEUVOL_PT_main(bpy.types.Panel):
+    bl_label = "Neural Volume"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Neural Volume"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.operator("neuvol.import_volume", icon="IMPORT")
+        if context.active_object is not None and context.active_object.type == "VOLUME":
+            layout.operator("neuvol.from_volume_object", icon="VOLUME_DATA")
+        obj = active_neural_object(context)
+        if obj is None:
+            layout.label(text="Select a neural-volume object")
+            return
+        s = obj.neuvol
+        col = layout.column(align=True)
+        col.prop(s, "source_path")
+        if s.source_path.lower().endswith(".vdb") and s.original is not None and s.original.type == "VOLUME":
+            col.prop_search(s, "source_grid", s.original.data, "grids")
+        row = col.row(align=True)
+        row.enabled = s.source_path.lower().endswith(".raw")
+        row.prop(s, "source_dims", text="")
+        row.prop(s, "source_dtype", text="")
+
+
+class NEUVOL_PT_compress(bpy.types.Panel):
+    bl_label = "Compress"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Neural Volume"
+    bl_parent_id = "NEUVOL_PT_main"
+
+    @classmethod
+    def poll(cls, context):
+        return active_neural_object(context) is not None
+
+    def draw(self, context):
+        layout = self.layout
+        obj = active_neural_object(context)
+        s = obj.neuvol
+        col = layout.column()
+        col.use_property_split = True
+        col.prop(s, "ratio")
+        col.prop(s, "max_bytes")
+        col.prop(s, "time_limit")
+        col.prop(s, "device")
+        if obj.name in JOBS:
+            job = JOBS[obj.name]
+            layout.progress(factor=job.fraction, type="BAR", text=job.status)
+            layout.operator("neuvol.cancel_compress", icon="CANCEL")
+        else:
+            layout.operator("neuvol.compress", icon="PLAY", text="Train")
+            if s.status:
+                layout.label(text=s.status)
+        if s.asset_bytes:
+            box = layout.box()
+            box.label(text=f"Ratio {s.achieved_ratio:.1f}  ·  {s.asset_bytes / 1024:.1f} KiB  ·  {s.psnr_db:.2f} dB")
+        col = layout.column()
+        col.prop(s, "asset_path")
+        row = col.row()
+        row.prop(s, "embed")
+        data = embedded_bytes(obj)
+        if data is not None:
+            row.label(text=f"{len(data) / 1024:.1f} KiB embedded")
+
+
+class NEUVOL_PT_look(bpy.types.Panel):
+    bl_label = "Look"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Neural Volume"
+    bl_parent_id = "NEUVOL_PT_main"
+
+    @classmethod
+    def poll(cls, context):
+        return active_neural_object(context) is not None
+
+    def draw(self, context):
+        layout = self.layout
+        s = active_neural_object(context).neuvol
+        layout.prop(s, "show_overlay")
+        if s.transfer_function is not None:
+            layout.template_color_ramp(s.transfer_function, "color_ramp", expand=True)
+        col = layout.column()
+        col.use_property_split = True
+        col.prop(s, "mode")
+        col.prop(s, "density_scale")
+        col.prop(s, "step_size")
+        if s.mode == "iso":
+            col.prop(s, "iso_value")
+        else:
+            col.prop(s, "shading")
+
+
+class NEUVOL_PT_output(bpy.types.Panel):
+    bl_label = "Render & Decode"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Neural Volume"
+    bl_parent_id = "NEUVOL_PT_main"
+
+    @classmethod
+    def poll(cls, context):
+        return active_neural_object(context) is not None
+
+    def draw(self, context):
+        layout = self.layout
+        s = active_neural_object(context).neuvol
+        layout.prop(context.scene.neuvol, "exr_path")
+        layout.operator("neuvol.render", icon="RENDER_STILL", text="Render Neural Volume")
+        layout.prop(s, "decode_resolution")
+        layout.operator("neuvol.decode_to_volume", icon="VOLUME_DATA", text="Decode to Volume")
+
+
+CLASSES = (NEUVOL_PT_main, NEUVOL_PT_compress, NEUVOL_PT_look, NEUVOL_PT_output)
