@@ -118,8 +118,11 @@ class TrainingJob:
     def running(self) -> bool:
         return self.result is None and self.error is None
 
-    def poll(self) -> list[dict]:
-        """Take in what the process printed since the last call; return the new events."""
+    def poll(self, on_event=None) -> list[dict]:
+        """Take in what the process printed since the last call; return the new events.
+
+        on_event(job, event) runs after each event is applied, so it sees the job as of that event.
+        """
         exited = self._process is not None and self._process.poll() is not None
         if exited:
             for thread in self._threads:
@@ -134,6 +137,8 @@ class TrainingJob:
             if event is not None:
                 events.append(event)
                 self._apply(event)
+                if on_event is not None:
+                    on_event(self, event)
         if exited and self.running:
             self.error = self._failure_message()
         return events
@@ -157,10 +162,12 @@ class TrainingJob:
 
     def wait(self, interval: float = 0.1, on_progress=None) -> dict:
         """Block until done (the operator's `execute`); returns the "done" event or raises."""
+        def progress_only(job, event):
+            if on_progress is not None and event.get("event") == "progress":
+                on_progress(job)
+
         while self.running:
-            for event in self.poll():
-                if on_progress is not None and event.get("event") == "progress":
-                    on_progress(self)
+            self.poll(progress_only)
             if self.running:
                 try:
                     self._process.wait(timeout=interval)

@@ -1,0 +1,88 @@
+"""Fixtures for testing the extension inside the real `bpy` module, headless.
+
+The extension is built with Blender's own builder (tools/build_extension.py), installed with
+Blender's extension operator into a throw-away repository and enabled, once per session; every
+test then starts from an empty file (`read_homefile`), so tests do not see each other's objects.
+Blender's user directory is pointed at a temporary folder before bpy is imported, so nothing is
+written to the real user's preferences or extension folders.
+"""
+from __future__ import annotations
+
+import importlib.util
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
+
+_USER_DIR = tempfile.mkdtemp(prefix="neuvol-blender-user-")
+os.environ.setdefault("BLENDER_USER_RESOURCES", _USER_DIR)
+
+bpy = pytest.importorskip("bpy")
+
+ROOT = Path(__file__).resolve().parents[2]
+DATA = ROOT.parent / "shared" / "data" / "volumes"
+REPO = "neuvol_test"
+MODULE = f"bl_ext.{REPO}.neuvol"
+FAKE_CLI = Path(__file__).with_name("fake_cli.py")
+
+
+def pytest_sessionfinish(session, exitstatus):
+    shutil.rmtree(_USER_DIR, ignore_errors=True)
+
+
+def _builder():
+    spec = importlib.util.spec_from_file_location("build_extension", ROOT / "tools" / "build_extension.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="session")
+def extension_zip(tmp_path_factory) -> Path:
+    (zip_path,) = _builder().build(tmp_path_factory.mktemp("dist"))
+    return zip_path
+
+
+@pytest.fixture(scope="session")
+def addon(extension_zip, tmp_path_factory):
+    """The installed, enabled extension's root module (`bl_ext.neuvol_test.neuvol`)."""
+    import addon_utils
+
+    repo_dir = tmp_path_factory.mktemp("extensions")
+    repos = bpy.context.preferences.extensions.repos
+    repo = repos.new(name=REPO, module=REPO, custom_directory=str(repo_dir), source="USER")
+    result = bpy.ops.extensions.package_install_files(filepath=str(extension_zip), repo=REPO,
+                                                      enable_on_install=True)
+    assert result == {"FINISHED"}
+    assert MODULE in bpy.context.preferences.addons
+    yield sys.modules[MODULE]
+    addon_utils.disable(MODULE, default_set=True)
+    repos.remove(repo)
+
+
+@pytest.fixture
+def blank(addon):
+    """An empty scene with the extension enabled; returns bpy.context."""
+    bpy.ops.wm.read_homefile(app_template="", use_empty=True)
+    yield bpy.context
+    bpy.ops.wm.read_homefile(app_template="", use_empty=True)
+
+
+def data_file(name: str) -> Path:
+    path = DATA / name
+    if not path.is_file():
+        pytest.skip(f"shared data {path} not present")
+    return path
+
+
+def core_module(name: str):
+    """The installed extension's core submodule, or skip while core has not written it yet."""
+    try:
+        return importlib.import_module(f"{MODULE}.core.{name}")
+    except ModuleNotFoundError as err:
+        if err.name and err.name.endswith(f"core.{name}"):
+            pytest.skip(f"core.{name} does not exist yet")
+        raise

@@ -1,0 +1,92 @@
+"""The training subprocess plumbing (addon/training.py), driven against a fake CLI that speaks
+the real protocol; no Blender needed."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import FAKE_CLI
+from neuvol.addon.training import (TrainingError, TrainingJob, cli_command, compress_args, format_progress,
+                                   parse_event)
+
+
+def fake(*extra: str, source: str = "vol.raw", output: str) -> list[str]:
+    return [sys.executable, str(FAKE_CLI), *compress_args(source, output, 50, 5, "cpu"), *extra]
+
+
+def test_parse_event_keeps_json_events_and_ignores_other_lines():
+    assert parse_event('{"event": "progress", "epoch": 1}\n') == {"event": "progress", "epoch": 1}
+    assert parse_event("Epoch 1 of 10") is None
+    assert parse_event('{"no_event": 1}') is None
+    assert parse_event('{"event": "progress", ') is None
+    assert parse_event("") is None
+
+
+def test_format_progress_shows_epoch_psnr_and_eta():
+    text = format_progress({"event": "progress", "epoch": 3, "epochs": 40, "psnr_db": 31.24, "eta_s": 75})
+    assert text == "epoch 3/40 · 31.2 dB · ETA 1 min 15 s"
+
+
+def test_compress_args_follow_the_cli():
+    args = compress_args("in.raw", "out.nvol", 100, 30, "auto", max_bytes=4096)
+    assert args == ["compress", "in.raw", "-o", "out.nvol", "--ratio", "100", "--time-limit", "30",
+                    "--device", "auto", "--progress", "jsonl", "--max-bytes", "4096"]
+
+
+def test_job_reports_progress_then_done(tmp_path):
+    out = tmp_path / "a.nvol"
+    seen = []
+    job = TrainingJob(fake(output=str(out))).start()
+    result = job.wait(interval=0.01, on_progress=lambda j: seen.append((j.fraction, j.status)))
+    assert result["event"] == "done" and result["epochs"] == 5 and result["output"] == str(out)
+    assert out.read_bytes() == b"fake asset"
+    assert [f for f, _ in seen] == pytest.approx([0.2, 0.4, 0.6, 0.8, 1.0])
+    assert seen[-1][1].startswith("epoch 5/5 · 25.0 dB")
+    assert job.fraction == 1.0 and not job.running and job.error is None
+
+
+def test_cancel_stops_early_and_still_gets_the_saved_model(tmp_path):
+    out = tmp_path / "a.nvol"
+    job = TrainingJob(fake("--epochs", "100000", "--delay", "0.01", output=str(out))).start()
+    deadline = time.time() + 30
+    while job.last_progress is None and time.time() < deadline:
+        job.poll()
+        time.sleep(0.01)
+    assert job.last_progress is not None
+    job.cancel()
+    result = job.wait(interval=0.01)
+    assert result["stopped_early"] is True and result["epochs"] < 100000
+    assert job.cancelled and out.is_file()
+
+
+def test_user_error_becomes_the_clis_one_line_message(tmp_path):
+    job = TrainingJob(fake(source="bad.raw", output=str(tmp_path / "a.nvol"))).start()
+    with pytest.raises(TrainingError, match=r"^bad\.raw: not a volume$"):
+        job.wait(interval=0.01)
+
+
+def test_a_crash_without_done_is_an_error_with_its_status():
+    job = TrainingJob([sys.executable, "-c", "import sys; print('boom', file=sys.stderr); sys.exit(3)"]).start()
+    with pytest.raises(TrainingError, match="status 3.*boom"):
+        job.wait(interval=0.01)
+
+
+def test_bootstrap_binds_neuvol_to_any_directory(tmp_path):
+    """Inside Blender the package is bl_ext.<repo>.neuvol in a folder maybe not named neuvol."""
+    root = tmp_path / "not_named_neuvol"
+    (root / "core").mkdir(parents=True)
+    (root / "__init__.py").write_text("")
+    (root / "core" / "__init__.py").write_text("")
+    (root / "core" / "cli.py").write_text(
+        "import json, sys\nfrom . import __name__ as pkg\n"
+        "print(json.dumps({'event': 'done', 'package': pkg, 'file': __file__, 'argv': sys.argv[1:]}))\n")
+    out = subprocess.run(cli_command(sys.executable, root, ["compress", "x.raw"]), capture_output=True,
+                         text=True, check=True).stdout
+    event = json.loads(out)
+    assert event["package"] == "neuvol.core"
+    assert event["file"] == str(root / "core" / "cli.py")
+    assert event["argv"] == ["compress", "x.raw"]
