@@ -1,0 +1,128 @@
+"""Writing and reading renders: EXR (float, premultiplied, optional Z) and PNG (sRGB 8-bit).
+
+Both writers go through a temporary file in the target folder and os.replace, so an interrupted
+render never leaves a half-written image where a good one was.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .errors import NeuvolError
+
+
+def _atomic(path: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp" + path.suffix, dir=path.parent or ".")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _check_rgba(rgba: np.ndarray) -> np.ndarray:
+    a = np.asarray(rgba)
+    if a.ndim != 3 or a.shape[2] != 4:
+        raise ValueError(f"expected an (H, W, 4) image, got shape {a.shape}")
+    return a
+
+
+def _check_folder(path: Path) -> None:
+    if not path.parent.is_dir():
+        raise NeuvolError(f"{path}: folder {path.parent} does not exist")
+
+
+def save_exr(path: str | os.PathLike, rgba: np.ndarray, depth: np.ndarray | None = None) -> None:
+    """float32 R, G, B, A (premultiplied, as EXR defines alpha) and Z when depth is given."""
+    import OpenEXR
+
+    path = Path(path)
+    _check_folder(path)
+    a = np.ascontiguousarray(_check_rgba(rgba), dtype=np.float32)
+    channels = {c: np.ascontiguousarray(a[..., i]) for i, c in enumerate("RGBA")}
+    if depth is not None:
+        z = np.ascontiguousarray(depth, dtype=np.float32)
+        if z.shape != a.shape[:2]:
+            raise ValueError(f"depth shape {z.shape} does not match image {a.shape[:2]}")
+        channels["Z"] = z
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+
+    def write(tmp):
+        with OpenEXR.File(header, channels) as f:
+            f.write(tmp)
+
+    _atomic(path, write)
+
+
+def load_exr(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
+    """(rgba float32 (H, W, 4), depth (H, W) or None) from an EXR written by save_exr."""
+    import OpenEXR
+
+    path = Path(path)
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            ch = {name: np.array(c.pixels, dtype=np.float32) for name, c in f.channels().items()}
+    except Exception as e:  # the binding raises plain Exceptions for unreadable files
+        raise NeuvolError(f"{path}: cannot read EXR ({e})") from None
+    missing = [c for c in "RGBA" if c not in ch]
+    if missing:
+        raise NeuvolError(f"{path}: EXR lacks channels {', '.join(missing)}")
+    rgba = np.stack([ch[c] for c in "RGBA"], axis=-1)
+    return rgba, ch.get("Z")
+
+
+def srgb_encode(linear: np.ndarray) -> np.ndarray:
+    """IEC 61966-2-1 transfer curve on [0, 1]."""
+    x = np.clip(linear, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def srgb_decode(encoded: np.ndarray) -> np.ndarray:
+    x = np.clip(encoded, 0.0, 1.0)
+    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4))
+
+
+def save_png(path: str | os.PathLike, rgba: np.ndarray) -> None:
+    """8-bit RGBA with straight alpha (PNG has no premultiplied mode), colour sRGB-encoded."""
+    from PIL import Image
+
+    path = Path(path)
+    _check_folder(path)
+    a = _check_rgba(rgba).astype(np.float64)
+    alpha = np.clip(a[..., 3], 0.0, 1.0)
+    straight = np.where(alpha[..., None] > 0, a[..., :3] / np.maximum(alpha, 1e-12)[..., None], 0.0)
+    out = np.empty(a.shape, dtype=np.uint8)
+    out[..., :3] = np.rint(srgb_encode(straight) * 255)
+    out[..., 3] = np.rint(alpha * 255)
+    _atomic(path, lambda tmp: Image.fromarray(out, "RGBA").save(tmp, format="PNG"))
+
+
+def load_png(path: str | os.PathLike) -> np.ndarray:
+    """Premultiplied linear float32 (H, W, 4) from an 8-bit PNG (the inverse of save_png)."""
+    from PIL import Image
+
+    path = Path(path)
+    try:
+        with Image.open(path) as im:
+            a = np.asarray(im.convert("RGBA"), dtype=np.float64) / 255.0
+    except OSError as e:
+        raise NeuvolError(f"{path}: cannot read PNG ({e})") from None
+    rgb = srgb_decode(a[..., :3]) * a[..., 3:4]
+    return np.concatenate([rgb, a[..., 3:4]], axis=-1).astype(np.float32)
+
+
+def save_image(path: str | os.PathLike, rgba: np.ndarray, depth: np.ndarray | None = None) -> None:
+    """By extension: .exr (with depth) or .png."""
+    suffix = Path(path).suffix.lower()
+    if suffix == ".exr":
+        save_exr(path, rgba, depth)
+    elif suffix == ".png":
+        save_png(path, rgba)
+    else:
+        raise NeuvolError(f"{path}: output must end in .exr or .png")
