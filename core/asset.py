@@ -1,0 +1,258 @@
+"""The `.nvol` asset file: one fV-SRN network, its latent grid(s) and everything to place and
+decode it (docs/asset-format.md is the byte-level specification).
+
+Loading never executes code (no pickle, no torch.load): a fixed binary prefix, a zlib-compressed
+JSON header and raw little-endian arrays, each size validated against the file before anything is
+allocated and each section checked with CRC-32. Saving is atomic, so a failed save keeps the
+previous asset.
+"""
+from __future__ import annotations
+
+import json
+import os
+import struct
+import tempfile
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .bricks import BrickGrid
+from .config import NetworkConfig
+from .errors import NeuvolError
+
+MAGIC = b"NVOL\x00\r\n\x1a"
+FORMAT_VERSION = 1
+PREFIX = struct.Struct("<8sIII")  # magic, version, header bytes, header crc32
+MAX_HEADER_BYTES = 1 << 20
+MAX_SECTIONS = 4096
+DTYPES = {"float16": np.float16, "float32": np.float32, "uint8": np.uint8}
+
+
+@dataclass
+class LatentGrid:
+    """One quantised latent grid: q uint8 (F, Rz, Ry, Rx); channel f decodes as lo[f] + q/255·(hi[f] − lo[f])."""
+
+    q: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def dequantised(self) -> np.ndarray:
+        """float32 (F, Rz, Ry, Rx)."""
+        scale = ((self.hi - self.lo) / 255.0).astype(np.float32)
+        return self.q.astype(np.float32) * scale[:, None, None, None] + self.lo[:, None, None, None]
+
+    @classmethod
+    def quantise(cls, values: np.ndarray) -> "LatentGrid":
+        """Per-channel min/max uint8 quantisation (paper sec. 4.2) of float (F, Rz, Ry, Rx)."""
+        v = np.asarray(values, dtype=np.float32)
+        if v.size == 0:
+            return cls(v.astype(np.uint8), np.zeros(v.shape[0], np.float32), np.zeros(v.shape[0], np.float32))
+        lo = v.min(axis=(1, 2, 3))
+        hi = v.max(axis=(1, 2, 3))
+        hi = np.where(hi > lo, hi, lo + 1e-6).astype(np.float32)
+        q = np.rint((v - lo[:, None, None, None]) / (hi - lo)[:, None, None, None] * 255.0)
+        return cls(np.clip(q, 0, 255).astype(np.uint8), lo.astype(np.float32), hi)
+
+
+@dataclass
+class Asset:
+    """A compressed volume, as stored.
+
+    keyframes: time of each latent grid (one grid at time 0 for a static volume).
+    value_range: (min, max) of the source in its own units; the network predicts (v − min)/(max − min).
+    header: everything else the file records (source, training statistics, creation time, ...).
+    """
+
+    config: NetworkConfig
+    weights: list[np.ndarray]
+    biases: list[np.ndarray]
+    grids: list[LatentGrid]
+    keyframes: list[float]
+    value_range: tuple[float, float]
+    dims: tuple[int, int, int]
+    index_to_world: np.ndarray = field(default_factory=lambda: np.eye(4))
+    bricks: BrickGrid | None = None
+    header: dict = field(default_factory=dict)
+
+    def normalised_to_world(self) -> np.ndarray:
+        """4x4 from normalised [0, 1]^3 box coordinates to world (voxel centres at (i + .5) / N)."""
+        u_to_index = np.eye(4)
+        u_to_index[:3, :3] = np.diag(np.array(self.dims, dtype=np.float64))
+        u_to_index[:3, 3] = -0.5
+        return np.asarray(self.index_to_world, dtype=np.float64) @ u_to_index
+
+    def to_bytes(self) -> bytes:
+        return _encode(self)
+
+
+def _sections(asset: Asset) -> list[tuple[str, np.ndarray]]:
+    out: list[tuple[str, np.ndarray]] = []
+    for i, (w, b) in enumerate(zip(asset.weights, asset.biases)):
+        out.append((f"layer{i}.weight", np.asarray(w, dtype=np.float16)))
+        out.append((f"layer{i}.bias", np.asarray(b, dtype=np.float16)))
+    for k, g in enumerate(asset.grids):
+        out.append((f"grid{k}.q", np.asarray(g.q, dtype=np.uint8)))
+        out.append((f"grid{k}.lohi", np.stack([g.lo, g.hi], axis=1).astype(np.float32)))
+    if asset.bricks is not None:
+        out.append(("bricks", np.asarray(asset.bricks.minmax, dtype=np.uint8)))
+    return out
+
+
+def _encode(asset: Asset) -> bytes:
+    sections = _sections(asset)
+    table, blobs, offset = [], [], 0
+    for name, arr in sections:
+        raw = np.ascontiguousarray(arr).astype(arr.dtype.newbyteorder("<"), copy=False).tobytes()
+        table.append({"name": name, "dtype": arr.dtype.name, "shape": list(arr.shape),
+                      "offset": offset, "nbytes": len(raw), "crc32": zlib.crc32(raw)})
+        blobs.append(raw)
+        offset += len(raw)
+    header = dict(asset.header)
+    header.update({
+        "format": "neuvol",
+        "network": asset.config.to_dict(),
+        "keyframes": [float(t) for t in asset.keyframes],
+        "value_range": [float(asset.value_range[0]), float(asset.value_range[1])],
+        "dims": [int(d) for d in asset.dims],
+        "index_to_world": [float(x) for x in np.asarray(asset.index_to_world, dtype=np.float64).ravel()],
+        "brick_size": asset.bricks.brick if asset.bricks is not None else 0,
+        "sections": table,
+    })
+    packed = zlib.compress(json.dumps(header, separators=(",", ":"), sort_keys=True).encode(), 9)
+    return PREFIX.pack(MAGIC, FORMAT_VERSION, len(packed), zlib.crc32(packed)) + packed + b"".join(blobs)
+
+
+def save_asset(asset: Asset, path: str | os.PathLike) -> int:
+    """Write atomically (temp file + rename in the same directory); returns the file size."""
+    data = asset.to_bytes()
+    path = Path(path)
+    if path.is_dir():
+        raise NeuvolError(f"{path}: is a directory, expected an asset file name")
+    if not path.parent.exists():
+        raise NeuvolError(f"{path}: directory {path.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        raise NeuvolError(f"{path}: cannot write asset: {e.strerror or e}") from None
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return len(data)
+
+
+def load_asset(path: str | os.PathLike) -> Asset:
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise NeuvolError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise NeuvolError(f"{path}: is a directory, not an asset") from None
+    except OSError as e:
+        raise NeuvolError(f"{path}: cannot read: {e.strerror or e}") from None
+    return load_asset_bytes(data, name=str(path))
+
+
+def load_asset_bytes(data: bytes, name: str = "<asset>") -> Asset:
+    """Parse and validate an asset held in memory (e.g. embedded in a .blend)."""
+    def bad(msg: str) -> NeuvolError:
+        return NeuvolError(f"{name}: not a valid neuvol asset: {msg}")
+
+    if len(data) < PREFIX.size:
+        raise bad(f"file is only {len(data)} bytes (truncated?)")
+    magic, version, hlen, hcrc = PREFIX.unpack_from(data)
+    if magic != MAGIC:
+        raise bad("wrong magic bytes (not an .nvol file)")
+    if version != FORMAT_VERSION:
+        raise bad(f"format version {version} is not supported (this neuvol reads version {FORMAT_VERSION})")
+    if hlen > MAX_HEADER_BYTES or PREFIX.size + hlen > len(data):
+        raise bad(f"header size {hlen} exceeds the file ({len(data)} bytes; truncated?)")
+    packed = data[PREFIX.size:PREFIX.size + hlen]
+    if zlib.crc32(packed) != hcrc:
+        raise bad("header checksum mismatch (file altered or damaged)")
+    try:
+        d = zlib.decompressobj()
+        text = d.decompress(packed, 16 * MAX_HEADER_BYTES)
+        if d.unconsumed_tail:
+            raise bad("header expands beyond the size limit")
+        header = json.loads(text)
+    except (zlib.error, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise bad(f"header is unreadable ({e})") from None
+    if not isinstance(header, dict) or header.get("format") != "neuvol":
+        raise bad("header is not a neuvol header")
+    try:
+        return _decode(header, memoryview(data)[PREFIX.size + hlen:], bad)
+    except NeuvolError:
+        raise
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        raise bad(f"header field missing or malformed ({type(e).__name__}: {e})") from None
+
+
+def _decode(header: dict, body: memoryview, bad) -> Asset:
+    table = header["sections"]
+    if not isinstance(table, list) or len(table) > MAX_SECTIONS:
+        raise bad("section table malformed")
+    arrays: dict[str, np.ndarray] = {}
+    expected = 0
+    for s in table:
+        dtype = DTYPES.get(s["dtype"])
+        if dtype is None:
+            raise bad(f"section {s['name']!r} has unsupported dtype {s['dtype']!r}")
+        shape = tuple(int(n) for n in s["shape"])
+        if any(n < 0 for n in shape) or len(shape) > 5:
+            raise bad(f"section {s['name']!r} has an invalid shape {shape}")
+        nbytes, offset = int(s["nbytes"]), int(s["offset"])
+        if int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize != nbytes:
+            raise bad(f"section {s['name']!r}: size {nbytes} does not match shape {shape}")
+        if offset != expected or offset + nbytes > len(body):
+            raise bad(f"section {s['name']!r} lies outside the file ({len(body)} data bytes; truncated?)")
+        raw = body[offset:offset + nbytes]
+        if zlib.crc32(raw) != int(s["crc32"]):
+            raise bad(f"section {s['name']!r} checksum mismatch (file altered or damaged)")
+        arrays[s["name"]] = np.frombuffer(raw, dtype=np.dtype(dtype).newbyteorder("<")).astype(dtype).reshape(shape)
+        expected = offset + nbytes
+    if expected != len(body):
+        raise bad(f"{len(body) - expected} unexpected bytes after the last section")
+
+    cfg = NetworkConfig.from_dict(header["network"])
+    weights, biases = [], []
+    for i, (o, n) in enumerate(cfg.layer_shapes()):
+        w, b = arrays.get(f"layer{i}.weight"), arrays.get(f"layer{i}.bias")
+        if w is None or b is None or w.shape != (o, n) or b.shape != (o,):
+            raise bad(f"layer {i} weights missing or not of shape ({o}, {n})")
+        weights.append(w)
+        biases.append(b)
+    keyframes = [float(t) for t in header["keyframes"]]
+    rx, ry, rz = cfg.latent_res
+    grids = []
+    for k in range(len(keyframes)):
+        q, lohi = arrays.get(f"grid{k}.q"), arrays.get(f"grid{k}.lohi")
+        want = (cfg.latent_features, rz, ry, rx)
+        if q is None or lohi is None or q.shape != want or lohi.shape != (cfg.latent_features, 2):
+            raise bad(f"latent grid {k} missing or not of shape {want}")
+        grids.append(LatentGrid(q, lohi[:, 0].copy(), lohi[:, 1].copy()))
+    if not keyframes or keyframes != sorted(keyframes):
+        raise bad("keyframe times must be a non-empty increasing list")
+    dims = tuple(int(n) for n in header["dims"])
+    if len(dims) != 3 or min(dims) < 1:
+        raise bad(f"invalid dims {dims}")
+    bricks = None
+    if "bricks" in arrays:
+        bricks = BrickGrid(arrays["bricks"], int(header["brick_size"]))
+    m = np.array(header["index_to_world"], dtype=np.float64)
+    if m.shape != (16,) or not np.isfinite(m).all():
+        raise bad("index_to_world must be 16 finite numbers")
+    vr = tuple(float(v) for v in header["value_range"])
+    if len(vr) != 2 or not all(np.isfinite(vr)) or vr[1] < vr[0]:
+        raise bad(f"invalid value range {vr}")
+    extra = {k: v for k, v in header.items() if k not in
+             ("network", "keyframes", "value_range", "dims", "index_to_world", "brick_size", "sections")}
+    return Asset(cfg, weights, biases, grids, keyframes, vr, dims, m.reshape(4, 4), bricks, extra)

@@ -1,0 +1,70 @@
+"""Meeting a size budget the paper's way: by choosing the latent grid resolution.
+
+Everything in the file counts (prefix, header, weights, grids, brick grid), because the ratio we
+report is source voxel bytes over the whole asset file. The grid keeps the volume's aspect ratio
+so anisotropic volumes (e.g. 256×256×128) spend texels where the voxels are.
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+from .bricks import brick_grid_bytes
+from .config import NetworkConfig
+from .errors import NeuvolError
+
+# Prefix + compressed JSON header; measured ~1.0-1.4 KB with full training statistics.
+HEADER_RESERVE = 2048
+
+
+def asset_bytes(cfg: NetworkConfig, dims: tuple[int, int, int], keyframes: int = 1) -> int:
+    """Upper bound of the asset file size for this network (header at its reserve)."""
+    rx, ry, rz = cfg.latent_res
+    f = cfg.latent_features
+    grids = keyframes * (f * rx * ry * rz + f * 8)
+    return HEADER_RESERVE + 2 * cfg.parameter_count() + grids + brick_grid_bytes(dims)
+
+
+def fit_latent_res(base: NetworkConfig, dims: tuple[int, int, int], max_bytes: int, keyframes: int = 1,
+                   source: str = "") -> NetworkConfig:
+    """The largest aspect-preserving latent grid for which the whole asset fits max_bytes."""
+    fixed = (HEADER_RESERVE + 2 * base.parameter_count() + keyframes * base.latent_features * 8
+             + brick_grid_bytes(dims))
+    per_texel = keyframes * base.latent_features
+    budget = max_bytes - fixed
+    where = f"{source}: " if source else ""
+    if per_texel == 0:
+        if budget < 0:
+            raise NeuvolError(f"{where}the network alone needs {fixed} bytes, more than the budget of {max_bytes}")
+        return base
+    if budget < per_texel * 8:
+        need = fixed + per_texel * 8
+        raise NeuvolError(
+            f"{where}budget of {max_bytes} bytes is too small: the smallest asset for this network is "
+            f"{need} bytes; lower --ratio or use a smaller network")
+    x, y, z = dims
+    texels = budget // per_texel
+
+    def res_for(scale: float) -> tuple[int, int, int]:
+        return tuple(max(2, min(n, int(n * scale))) for n in (x, y, z))
+
+    lo, hi = 0.0, 1.0
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        r = res_for(mid)
+        if r[0] * r[1] * r[2] <= texels:
+            lo = mid
+        else:
+            hi = mid
+    res = list(res_for(lo))
+    # Spend what is left one axis step at a time, smallest relative resolution first.
+    while True:
+        order = sorted(range(3), key=lambda a: res[a] / dims[a])
+        for a in order:
+            trial = res.copy()
+            trial[a] += 1
+            if trial[a] <= dims[a] and trial[0] * trial[1] * trial[2] <= texels:
+                res = trial
+                break
+        else:
+            break
+    return replace(base, latent_res=tuple(res))

@@ -1,0 +1,141 @@
+"""Forward (and adjoint) pass of a quantised fV-SRN asset on the CPU: decode, point sampling and
+the CPU renderer all go through here, so none of them needs torch.
+
+The arithmetic lives in `kernels_cpu` (fused, compiled with numba); this module prepares the
+float32 weights and dequantised latent tables once per asset and handles time.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import kernels_cpu
+from .asset import Asset
+from .errors import NeuvolError
+
+
+class Evaluator:
+    """Evaluates an asset's network at arbitrary normalised positions (and times)."""
+
+    def __init__(self, asset: Asset):
+        self.asset = asset
+        cfg = asset.config
+        self.cfg = cfg
+        shapes = cfg.layer_shapes()
+        self.shapes = np.array(shapes, dtype=np.int64)
+        self.flat_w = np.concatenate([np.asarray(w, np.float32).ravel() for w in asset.weights])
+        self.flat_b = np.concatenate([np.asarray(b, np.float32).ravel() for b in asset.biases])
+        self.w_off = np.cumsum([0] + [o * i for o, i in shapes[:-1]]).astype(np.int64)
+        self.b_off = np.cumsum([0] + [o for o, _ in shapes[:-1]]).astype(np.int64)
+        # Latent tables (texels, F), decoded once, as the CUDA texture read does per fetch.
+        f = cfg.latent_features
+        self.tables = [np.ascontiguousarray(g.dequantised().reshape(f, -1).T) if f else
+                       np.zeros((1, 0), np.float32) for g in asset.grids]
+        self.res = np.array(cfg.latent_res, dtype=np.int64)
+        m = cfg.fourier_features
+        self.octaves = (m + 2) // 3
+        self.act = kernels_cpu.ACT_IDS[cfg.activation]
+        self._blend_key: tuple | None = None
+        self._blend = self.tables[0]
+
+    def _time_weights(self, time: float | None) -> tuple[int, int, float, float]:
+        """(key a, key b, weight of b, normalised time input) for a time in source frame units."""
+        keys = self.asset.keyframes
+        if len(keys) == 1 or time is None:
+            return 0, 0, 0.0, 0.0
+        t = float(np.clip(time, keys[0], keys[-1]))
+        b = min(max(int(np.searchsorted(keys, t, side="right")), 1), len(keys) - 1)
+        a = b - 1
+        wb = (t - keys[a]) / (keys[b] - keys[a])
+        tn = (t - keys[0]) / (keys[-1] - keys[0]) if self.cfg.time_encoding == "direct" else 0.0
+        return a, b, float(wb), float(tn)
+
+    def _table(self, a: int, b: int, wb: float) -> np.ndarray:
+        """Latent table at a time: keyframes a and b blended once per call, not per sample."""
+        if wb == 0.0:
+            return self.tables[a]
+        key = (a, b, wb)
+        if self._blend_key != key:
+            self._blend = (1 - np.float32(wb)) * self.tables[a] + np.float32(wb) * self.tables[b]
+            self._blend_key = key
+        return self._blend
+
+    def _args(self, u: np.ndarray, time: float | None):
+        a, b, wb, tn = self._time_weights(time)
+        u = np.ascontiguousarray(u, dtype=np.float32).reshape(-1, 3)
+        return (u, np.float32(tn), self.cfg.fourier_features, self.octaves, self.res,
+                self._table(a, b, wb), self.flat_w, self.flat_b,
+                self.w_off, self.b_off, self.shapes, self.act)
+
+    def sample_raw(self, u: np.ndarray, time: float | None = None) -> np.ndarray:
+        """Unclamped network output (normalised units) at positions u (N, 3) in [0, 1]^3."""
+        return kernels_cpu.forward(*self._args(u, time))
+
+    def sample(self, u: np.ndarray, time: float | None = None) -> np.ndarray:
+        """Normalised density in [0, 1] at u (N, 3)."""
+        return np.clip(self.sample_raw(u, time), 0.0, 1.0)
+
+    def sample_with_gradient(self, u: np.ndarray, time: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Values (N,) in [0, 1] and the analytic gradient d value / d u (N, 3) by the adjoint
+        method: one backward pass through the MLP and the latent interpolation. The gradient is
+        that of the unclamped network output, so shading stays defined where values clip."""
+        out, grad = kernels_cpu.adjoint(*self._args(u, time))
+        return np.clip(out, 0.0, 1.0), grad
+
+
+def voxel_centres(dims: tuple[int, int, int], z_slice: slice | None = None) -> np.ndarray:
+    """(N, 3) normalised voxel-centre positions in (Z, Y, X) memory order (x fastest)."""
+    x, y, z = dims
+    zs = (np.arange(z, dtype=np.float32) + 0.5) / z
+    if z_slice is not None:
+        zs = zs[z_slice]
+    ys = (np.arange(y, dtype=np.float32) + 0.5) / y
+    xs = (np.arange(x, dtype=np.float32) + 0.5) / x
+    grid = np.empty((len(zs), y, x, 3), dtype=np.float32)
+    grid[..., 0] = xs[None, None, :]
+    grid[..., 1] = ys[None, :, None]
+    grid[..., 2] = zs[:, None, None]
+    return grid.reshape(-1, 3)
+
+
+def decode_normalised(asset: Asset, dims: tuple[int, int, int] | None = None, time: float | None = None) -> np.ndarray:
+    """float32 (Z, Y, X) normalised [0, 1] field at voxel centres of `dims` (default: source dims)."""
+    dims = tuple(int(d) for d in (dims or asset.dims))
+    if len(dims) != 3 or min(dims) < 1 or np.prod(dims, dtype=np.int64) > 2**31:
+        raise NeuvolError(f"decode resolution {dims} is not a valid (X, Y, Z) size")
+    ev = Evaluator(asset)
+    x, y, z = dims
+    out = np.empty((z, y, x), dtype=np.float32)
+    per = max(1, (1 << 21) // (x * y))  # slabs of ~2M samples bound the memory
+    for z0 in range(0, z, per):
+        sl = slice(z0, min(z, z0 + per))
+        out[sl] = ev.sample(voxel_centres(dims, sl), time).reshape(-1, y, x)
+    return out
+
+
+def decode(asset: Asset, dims: tuple[int, int, int] | None = None, time: float | None = None) -> np.ndarray:
+    """float32 (Z, Y, X) in the source's units."""
+    lo, hi = asset.value_range
+    return decode_normalised(asset, dims, time) * np.float32(hi - lo) + np.float32(lo)
+
+
+class AssetField:
+    """The renderer's Field protocol (core/field.py) over an asset at one time."""
+
+    def __init__(self, asset: Asset, time: float | None = None):
+        self.asset = asset
+        self.time = time
+        self.dims = tuple(asset.dims)
+        self.bricks = asset.bricks if len(asset.keyframes) == 1 else None
+        self.evaluator = Evaluator(asset)
+
+    def sample(self, u: np.ndarray) -> np.ndarray:
+        return self.evaluator.sample(u, self.time)
+
+    def sample_with_gradient(self, u: np.ndarray, method: str = "fd") -> tuple[np.ndarray, np.ndarray]:
+        if method == "adjoint":
+            return self.evaluator.sample_with_gradient(u, self.time)
+        if method != "fd":
+            raise NeuvolError(f"unknown gradient method {method!r}; choose fd or adjoint")
+        from .field import fd_gradient
+
+        return fd_gradient(self, u)

@@ -1,0 +1,57 @@
+"""Where the trainer draws its positions: uniformly, proportional to density, or adaptively
+proportional to the current error (paper sec. 5.4), always mixed with a uniform share so no
+region is forgotten.
+
+Non-uniform sampling picks coarse cells by inverse-CDF lookup (searchsorted on the cumulative
+weights — much faster than multinomial for millions of draws) and then a uniform point inside the
+cell.
+"""
+from __future__ import annotations
+
+import torch
+
+UNIFORM_SHARE = 0.25
+
+
+class CellSampler:
+    """Draws normalised positions (N, 3) from per-cell weights on a (Cz, Cy, Cx) grid."""
+
+    def __init__(self, cells: tuple[int, int, int], generator: torch.Generator):
+        self.cells = cells  # (Cz, Cy, Cx)
+        self.gen = generator
+        self.cdf: torch.Tensor | None = None
+
+    def set_weights(self, weights: torch.Tensor | None) -> None:
+        if weights is None:
+            self.cdf = None
+            return
+        w = weights.flatten().double().clamp(min=0)
+        w = w / w.sum().clamp(min=1e-30)
+        w = (1 - UNIFORM_SHARE) * w + UNIFORM_SHARE / w.numel()
+        self.cdf = torch.cumsum(w, 0).float()
+        self.cdf[-1] = 1.0
+
+    def draw(self, n: int) -> torch.Tensor:
+        u = torch.rand(n, 3, generator=self.gen)
+        if self.cdf is None:
+            return u
+        cz, cy, cx = self.cells
+        cell = torch.searchsorted(self.cdf, torch.rand(n, generator=self.gen)).clamp(max=self.cdf.numel() - 1)
+        iz = torch.div(cell, cy * cx, rounding_mode="floor")
+        iy = torch.div(cell, cx, rounding_mode="floor") % cy
+        ix = cell % cx
+        idx = torch.stack([ix, iy, iz], 1).float()
+        size = torch.tensor([cx, cy, cz], dtype=torch.float32)
+        return (idx + u) / size
+
+
+def coarse_cells(dims: tuple[int, int, int], target: int = 64) -> tuple[int, int, int]:
+    """(Cz, Cy, Cx) error/density grid: at most `target` cells per axis, never finer than voxels."""
+    x, y, z = dims
+    return (min(z, target), min(y, target), min(x, target))
+
+
+def density_weights(volume: torch.Tensor, cells: tuple[int, int, int]) -> torch.Tensor:
+    """Mean normalised density per coarse cell of a (Z, Y, X) tensor."""
+    pooled = torch.nn.functional.adaptive_avg_pool3d(volume[None, None], cells)
+    return pooled[0, 0]
