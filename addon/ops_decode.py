@@ -14,6 +14,7 @@ import bpy
 from .objects import active_neural_object, native_volume_object
 from .package import user_dir
 from .placement import unit_index_to_world
+from .properties import BLEND_RELATIVE
 from .reporting import reports_errors
 from .storage import has_asset, load_object_asset
 
@@ -48,7 +49,7 @@ class NEUVOL_OT_decode_to_volume(bpy.types.Operator):
 
     resolution: bpy.props.IntVectorProperty(name="Resolution", size=3, min=0, default=(0, 0, 0),
                                             description="Voxels in x, y, z; 0 = the object's setting (else the source's)")
-    filepath: bpy.props.StringProperty(name="VDB", subtype="FILE_PATH",
+    filepath: bpy.props.StringProperty(name="VDB", subtype="FILE_PATH", options=BLEND_RELATIVE,
                                        description="Where to write the VDB; empty = next to the .blend")
 
     @classmethod

@@ -45,14 +45,16 @@ def write_preview_vdb(volume, name: str) -> str:
     return str(target)
 
 
-def apply_asset_stats(obj, header: dict) -> None:
+def apply_asset_stats(obj, asset, asset_bytes: int) -> None:
+    """Panel statistics from an asset file's header (quality and training sections)."""
+    header = asset.header
+    quality, source, training = (header.get(k, {}) or {} for k in ("quality", "source", "training"))
     s = obj.neuvol
-    s.psnr_db = float(header.get("psnr_db", 0.0) or 0.0)
-    s.achieved_ratio = float(header.get("ratio", 0.0) or 0.0)
-    s.asset_bytes = int(header.get("asset_bytes", 0) or 0)
-    if header.get("original_bytes"):
-        s.original_bytes = float(header["original_bytes"])
-    s.train_seconds = float(header.get("train_seconds", 0.0) or 0.0)
+    s.psnr_db = float(quality.get("psnr_db", 0.0) or 0.0)
+    s.achieved_ratio = float(quality.get("ratio", 0.0) or 0.0)
+    s.asset_bytes = int(asset_bytes)
+    s.original_bytes = float(source.get("bytes", 0) or 0)
+    s.train_seconds = float(training.get("seconds", 0.0) or 0.0)
 
 
 class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
@@ -139,8 +141,7 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
         obj = create_neural_object(context, name, asset.normalised_to_world())
         obj.neuvol.asset_path = _relpath(path)
         obj.neuvol.source_dims = asset.dims
-        obj.neuvol.source_path = _relpath(str(asset.header.get("source", ""))) if asset.header.get("source") else ""
-        apply_asset_stats(obj, asset.header)
+        apply_asset_stats(obj, asset, os.path.getsize(path))
         return obj
 
 

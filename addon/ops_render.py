@@ -10,6 +10,7 @@ import numpy as np
 
 from .look import object_box, render_settings, scene_camera, transfer_function
 from .objects import active_neural_object
+from .properties import BLEND_RELATIVE
 from .reporting import reports_errors
 from .storage import has_asset, load_object_asset
 
@@ -53,7 +54,7 @@ class NEUVOL_OT_render(bpy.types.Operator):
     bl_label = "Render Neural Volume"
     bl_options = {"REGISTER"}
 
-    filepath: bpy.props.StringProperty(name="EXR", subtype="FILE_PATH",
+    filepath: bpy.props.StringProperty(name="EXR", subtype="FILE_PATH", options=BLEND_RELATIVE,
                                        description="Also write RGBA + depth to this EXR; empty = the scene's setting")
 
     @classmethod

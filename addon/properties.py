@@ -9,7 +9,23 @@ from __future__ import annotations
 
 import bpy
 
+def _blend_relative() -> set[str]:
+    """Blender 4.5+ warns about '//' paths unless the property says it supports them (4.2 lacks the option)."""
+    try:
+        bpy.props.StringProperty(subtype="FILE_PATH", options={"PATH_SUPPORTS_BLEND_RELATIVE"})
+    except TypeError:
+        return set()
+    return {"PATH_SUPPORTS_BLEND_RELATIVE"}
+
+
+BLEND_RELATIVE = _blend_relative()
 DTYPES = [(d, d, f"{d} voxels") for d in ("uint8", "uint16", "int16", "float32", "float64")]
+
+
+def _embed_changed(self, context):
+    from .storage import sync_embedding
+
+    sync_embedding(self.id_data)
 
 
 def _redraw(self, context):
@@ -22,7 +38,7 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
     is_neural: bpy.props.BoolProperty(name="Neural Volume", default=False)
 
     # Where the original came from (what `compress` trains on).
-    source_path: bpy.props.StringProperty(name="Source", subtype="FILE_PATH",
+    source_path: bpy.props.StringProperty(name="Source", subtype="FILE_PATH", options=BLEND_RELATIVE,
                                           description="Original volume file (.raw, .npy or .vdb)")
     source_grid: bpy.props.StringProperty(name="Grid", description="VDB grid that is compressed")
     source_dims: bpy.props.IntVectorProperty(name="Dimensions", size=3, min=1, default=(1, 1, 1),
@@ -34,9 +50,9 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
                                        description="Native Volume object decoded from the asset")
 
     # The asset.
-    asset_path: bpy.props.StringProperty(name="Asset", subtype="FILE_PATH",
+    asset_path: bpy.props.StringProperty(name="Asset", subtype="FILE_PATH", options=BLEND_RELATIVE,
                                          description="The .nvol file; '//' is the .blend's folder")
-    embed: bpy.props.BoolProperty(name="Embed in .blend", default=False,
+    embed: bpy.props.BoolProperty(name="Embed in .blend", default=False, update=_embed_changed,
                                   description="Keep a copy of the asset inside the .blend so it travels alone")
 
     # Compression settings.
@@ -84,7 +100,7 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
 
 
 class NeuvolSceneSettings(bpy.types.PropertyGroup):
-    exr_path: bpy.props.StringProperty(name="EXR", subtype="FILE_PATH",
+    exr_path: bpy.props.StringProperty(name="EXR", subtype="FILE_PATH", options=BLEND_RELATIVE,
                                        description="Also write the neural render (RGBA + depth) here; empty = don't")
 
 

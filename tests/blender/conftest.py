@@ -86,3 +86,21 @@ def core_module(name: str):
         if err.name and err.name.endswith(f"core.{name}"):
             pytest.skip(f"core.{name} does not exist yet")
         raise
+
+
+@pytest.fixture(scope="session")
+def fuel_asset(tmp_path_factory) -> Path:
+    """A small real asset (fuel 64x33x32, a few seconds of training), saved as .nvol."""
+    pytest.importorskip("torch")
+    import numpy as np
+
+    from neuvol.core.asset import save_asset
+    from neuvol.core.compress import CompressSettings, compress
+    from neuvol.core.volume import Volume
+
+    raw = data_file("fuel_64x33x32_uint8.raw")
+    data = np.fromfile(raw, dtype=np.uint8).reshape(32, 33, 64)
+    result = compress(Volume(data, source=str(raw)), CompressSettings(ratio=4, epochs=1, time_limit=3, threads=2))
+    path = tmp_path_factory.mktemp("assets") / "fuel.nvol"
+    save_asset(result.asset, path)
+    return path
