@@ -1,0 +1,149 @@
+"""The viewport preview: its camera agrees with bpy_extras.view3d_utils, its progressive schedule
+goes coarse to fine, and it draws into a real GPU framebuffer (after a Workbench render has
+initialised the gpu module headless)."""
+from __future__ import annotations
+
+import sys
+import threading
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from mathutils import Matrix, Vector
+
+from conftest import MODULE, bpy
+
+pytestmark = pytest.mark.blender
+
+
+def addon_module(name):
+    return sys.modules[f"{MODULE}.addon.{name}"]
+
+
+def fake_view(perspective: bool, width=64, height=48):
+    """A region and region_3d as view3d_utils reads them, from a camera data block's matrices."""
+    cam = bpy.data.cameras.new("view")
+    cam.type = "PERSP" if perspective else "ORTHO"
+    cam.ortho_scale = 5.0
+    obj = bpy.data.objects.new("view", cam)
+    obj.location = (3.0, -5.0, 2.0)
+    obj.rotation_euler = (Vector((0.2, 0.1, 0.3)) - obj.location).to_track_quat("-Z", "Y").to_euler()
+    bpy.context.scene.collection.objects.link(obj)
+    window = obj.calc_matrix_camera(bpy.context.evaluated_depsgraph_get(), x=width, y=height)
+    view = obj.matrix_world.inverted()
+    region = SimpleNamespace(width=width, height=height)
+    rv3d = SimpleNamespace(view_matrix=view, window_matrix=window, perspective_matrix=window @ view,
+                           is_perspective=perspective, view_perspective="PERSP" if perspective else "ORTHO",
+                           view_distance=10.0)
+    return region, rv3d
+
+
+@pytest.mark.parametrize("perspective", [True, False])
+def test_preview_rays_match_view3d_utils(blank, perspective):
+    from bpy_extras import view3d_utils
+
+    region, rv3d = fake_view(perspective)
+    camera = addon_module("look").view_camera(region, rv3d)
+    assert (camera.width, camera.height) == (64, 48)
+    cols, rows = np.array([0, 17, 63, 31]), np.array([0, 40, 47, 23])
+    origins, dirs, _ = camera.rays(cols, rows)
+    for o, d, c, r in zip(origins, dirs, cols, rows):
+        coord = (c + 0.5, region.height - (r + 0.5))  # region y grows upwards
+        want_dir = view3d_utils.region_2d_to_vector_3d(region, rv3d, coord)
+        np.testing.assert_allclose(d, np.array(want_dir), atol=1e-5)
+        # view3d_utils' origin (eye or ortho plane) and ours (near plane) are on the same ray.
+        back = view3d_utils.location_3d_to_region_2d(region, rv3d, Vector(o))
+        np.testing.assert_allclose(np.array(back), coord, atol=1e-3)
+    point = Vector((0.3, 0.2, 0.1))
+    want = view3d_utils.location_3d_to_region_2d(region, rv3d, point)
+    got = camera.project(np.array([point]))[0]
+    np.testing.assert_allclose(got, (want.x, region.height - want.y), atol=1e-4)
+    half = addon_module("look").view_camera(region, rv3d, scale=8)
+    assert (half.width, half.height) == (8, 6)
+
+
+def test_progressive_passes_go_coarse_to_fine_and_restart_on_change(addon):
+    overlay = addon_module("overlay")
+    started = []
+
+    def make_job(scale):
+        started.append(scale)
+        return lambda keep_going: np.full((1, 1, 4), 1.0 / scale, dtype=np.float32)
+
+    preview = overlay.Preview()
+    for _ in range(10):
+        preview.request(("view", 1), make_job)
+        preview.thread.join(5)
+    assert started == list(overlay.SCALES)
+    assert preview.rgba[0, 0, 0] == 1.0 and preview.serial == len(overlay.SCALES)
+
+    started.clear()
+    preview.request(("view", 2), make_job)
+    preview.thread.join(5)
+    assert started == [overlay.SCALES[0]]
+
+
+def test_a_changed_view_cancels_the_running_pass(addon):
+    overlay = addon_module("overlay")
+    gate = threading.Event()
+
+    def slow(scale):
+        def job(keep_going):
+            gate.wait(5)
+            return np.zeros((1, 1, 4), dtype=np.float32) if keep_going() else None
+        return job
+
+    preview = overlay.Preview()
+    preview.request(("a",), slow)
+    first = preview.thread
+    preview.request(("b",), slow)  # still busy: cancels, the next redraw starts the new pass
+    gate.set()
+    first.join(5)
+    assert preview.rgba is None and preview.level == 0
+    preview.request(("b",), slow)
+    preview.thread.join(5)
+    assert preview.rgba is not None and preview.level == 1
+
+
+@pytest.fixture(scope="module")
+def gpu_ready(addon, tmp_path_factory):
+    """Headless bpy has no GPU context until something renders; a 4x4 Workbench frame makes one."""
+    bpy.ops.wm.read_homefile(app_template="", use_empty=True)
+    scene = bpy.context.scene
+    scene.render.engine = "BLENDER_WORKBENCH"
+    scene.render.resolution_x = scene.render.resolution_y = 4
+    cam = bpy.data.objects.new("c", bpy.data.cameras.new("c"))
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    scene.render.filepath = str(tmp_path_factory.mktemp("wb") / "wb.png")
+    bpy.ops.render.render(write_still=True)
+    import gpu
+
+    return gpu
+
+
+def test_preview_image_draws_into_a_framebuffer(gpu_ready):
+    gpu = gpu_ready
+    overlay = addon_module("overlay")
+    h, w = 6, 8
+    rgba = np.zeros((h, w, 4), dtype=np.float32)
+    rgba[0, :, :] = (0.5, 0.25, 0.0, 0.5)  # top row: half-transparent orange, premultiplied
+    rgba[h - 1, 0] = (0.0, 0.0, 1.0, 1.0)  # bottom-left pixel: opaque blue
+    offscreen = gpu.types.GPUOffScreen(w, h, format="RGBA32F")
+    with offscreen.bind():
+        fb = gpu.state.active_framebuffer_get()
+        fb.clear(color=(0.0, 0.0, 0.0, 0.0))
+        with gpu.matrix.push_pop(), gpu.matrix.push_pop_projection():
+            gpu.matrix.load_identity()
+            gpu.matrix.load_projection_matrix(_pixel_projection(w, h))
+            overlay.draw_rgba(rgba, w, h)
+        buf = fb.read_color(0, 0, w, h, 4, 0, "FLOAT")
+    offscreen.free()
+    buf.dimensions = w * h * 4
+    drawn = np.array(buf, dtype=np.float32).reshape(h, w, 4)[::-1]  # framebuffer rows go bottom-up
+    np.testing.assert_allclose(drawn, rgba, atol=1e-3)
+
+
+def _pixel_projection(w, h):
+    """Region pixel coordinates (0..w, 0..h) to clip space, as a POST_PIXEL handler has them."""
+    return Matrix(((2.0 / w, 0, 0, -1), (0, 2.0 / h, 0, -1), (0, 0, 1, 0), (0, 0, 0, 1)))
