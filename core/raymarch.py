@@ -28,6 +28,10 @@ class MarchSetup:
 
     field: Field
     texture: np.ndarray          # (R, 4) TF texture
+    tex_alpha: np.ndarray        # (R,) its alpha, and the difference to the next texel
+    tex_alpha_slope: np.ndarray
+    tex_rgb: np.ndarray          # (R, 3) its colour, and the difference to the next texel
+    tex_rgb_slope: np.ndarray
     alpha_scale: float           # tf.opacity_scale * settings.opacity_scale
     step: float                  # voxels
     mode: str                    # "dvr" | "iso"
@@ -148,6 +152,25 @@ def _world_depth(setup: MarchSetup, u: np.ndarray) -> np.ndarray:
     return (-(p @ v[:3] + v[3])).astype(np.float32)
 
 
+def _texel(r: int, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Texel index and fraction of a linear, clamp-addressed fetch (docs/rendering.md §4)."""
+    c = v * np.float32(r) - np.float32(0.5)
+    np.clip(c, 0, r - 1, out=c)
+    i = np.minimum(np.floor(c), r - 2)
+    f = c - i
+    return i.astype(np.intp), f
+
+
+def _opacity_correction(a_ref: np.ndarray, step: float) -> np.ndarray:
+    """1 - (1 - a)^(Δ/Δ_ref); the default half-voxel step is a square root, much cheaper than pow."""
+    keep = 1.0 - a_ref
+    if step == 0.5:
+        keep = np.sqrt(keep)
+    elif step != 1.0:
+        keep = keep ** np.float32(step)
+    return 1.0 - keep
+
+
 def _march_dvr(setup: MarchSetup, rays: Rays, rgba_out: np.ndarray, depth_out: np.ndarray) -> int:
     n = rays.pix.shape[0]
     s = setup.batch_steps
@@ -155,31 +178,31 @@ def _march_dvr(setup: MarchSetup, rays: Rays, rgba_out: np.ndarray, depth_out: n
     color = np.zeros((n, 3), dtype=np.float32)
     acc = np.zeros(n, dtype=np.float32)
     depth = np.full(n, np.inf, dtype=np.float32)
-    exponent = np.float32(setup.step)  # Δ / Δ_ref with Δ_ref = 1 voxel
     samples = 0
     while n:
         if setup.skip is not None:
             _skip_empty(setup, rays, k)
         t, u, valid = _positions(rays, k, s)
         mask = _occupied(setup, u, valid)
-        alpha = np.zeros((n, s), dtype=np.float32)
-        rgb = np.zeros((n, s, 3), dtype=np.float32)
-        idx = np.nonzero(mask)
-        if idx[0].size:
-            um = u[idx]
+        alpha = np.zeros(n * s, dtype=np.float32)
+        sel = np.flatnonzero(mask)  # flat (ray, step) indices of the samples to evaluate
+        lit = sel[:0]
+        if sel.size:
+            um = u.reshape(-1, 3)[sel]
             v = setup.field.sample(um)
             samples += v.shape[0]
-            tex = lookup(setup.texture, v)
-            a_ref = np.minimum(tex[:, 3] * np.float32(setup.alpha_scale), np.float32(1.0))
-            c = tex[:, :3]
-            if setup.shading:
-                lit = np.nonzero(a_ref > 0)[0]
-                if lit.size:
-                    _, g = setup.field.sample_with_gradient(um[lit], setup.gradient_method)
-                    c = c.copy()
-                    c[lit] = shade(c[lit], g, setup.inv_box3, rays.dir_world[idx[0][lit]], setup.material)
-            alpha[idx] = 1.0 - (1.0 - a_ref) ** exponent
-            rgb[idx] = c
+            i, f = _texel(setup.texture.shape[0], v)
+            a_ref = setup.tex_alpha.take(i) + f * setup.tex_alpha_slope.take(i)
+            a_ref *= np.float32(setup.alpha_scale)
+            np.minimum(a_ref, np.float32(1.0), out=a_ref)
+            nz = np.flatnonzero(a_ref > 0)  # colour and gradients only where the sample shows
+            lit = sel[nz]
+            alpha[lit] = _opacity_correction(a_ref[nz], setup.step)
+            c = setup.tex_rgb[i[nz]] + f[nz, None] * setup.tex_rgb_slope[i[nz]]
+            if setup.shading and nz.size:
+                _, g = setup.field.sample_with_gradient(um[nz], setup.gradient_method)
+                c = shade(c, g, setup.inv_box3, rays.dir_world[lit // s], setup.material)
+        alpha = alpha.reshape(n, s)
         # Transmittance before each sample, and the opacity the ray had reached before it.
         trans = np.cumprod(1.0 - alpha, axis=1)
         before = np.empty_like(trans)
@@ -187,8 +210,11 @@ def _march_dvr(setup: MarchSetup, rays: Rays, rgba_out: np.ndarray, depth_out: n
         before[:, 1:] = trans[:, :-1]
         remaining = (1.0 - acc)[:, None]
         take = (1.0 - remaining * before) < setup.early_termination  # a prefix of each row
-        weight = np.where(take, remaining * before * alpha, 0.0)
-        color += np.einsum("ns,nsc->nc", weight, rgb)
+        if lit.size:
+            w = (remaining * before * np.where(take, alpha, 0.0)).reshape(-1)[lit]
+            ray = lit // s
+            for ch in range(3):
+                color[:, ch] += np.bincount(ray, weights=w * c[:, ch], minlength=n).astype(np.float32)
         after = 1.0 - remaining * trans
         last = np.where(take, after, 0.0).max(axis=1)
         acc = np.maximum(acc, last).astype(np.float32)

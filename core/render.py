@@ -186,8 +186,12 @@ def render(field: Field, camera: Camera, tf: TransferFunction, settings: RenderS
     texture = tf.texture()
     skip = skip_distances(empty_bricks(field, tf, settings, texture))
     counts = np.array(skip.shape[::-1] if skip is not None else (1, 1, 1), dtype=np.intp)
+    slope = np.zeros_like(texture)
+    slope[:-1] = texture[1:] - texture[:-1]
     setup = MarchSetup(
-        field=field, texture=texture, alpha_scale=tf.opacity_scale * settings.opacity_scale,
+        field=field, texture=texture, tex_alpha=np.ascontiguousarray(texture[:, 3]),
+        tex_alpha_slope=np.ascontiguousarray(slope[:, 3]), tex_rgb=np.ascontiguousarray(texture[:, :3]),
+        tex_rgb_slope=np.ascontiguousarray(slope[:, :3]), alpha_scale=tf.opacity_scale * settings.opacity_scale,
         step=float(settings.step), mode=settings.mode, early_termination=float(settings.early_termination),
         depth_threshold=float(settings.depth_threshold), iso_value=float(settings.iso_value),
         iso_refine_steps=int(settings.iso_refine_steps), shading=settings.shading,

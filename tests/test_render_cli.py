@@ -1,0 +1,91 @@
+"""`neuvol render` / `compare-render` through argparse, on a random asset and a real volume."""
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from neuvol.core.asset import Asset, LatentGrid, save_asset
+from neuvol.core.cli_render import add_commands
+from neuvol.core.config import NetworkConfig
+from neuvol.core.errors import NeuvolError
+from neuvol.core.image_io import load_exr, load_png
+
+FUEL = Path(__file__).resolve().parents[1] / "../shared/data/volumes/fuel_64x33x32_uint8.raw"
+
+
+def parser():
+    p = argparse.ArgumentParser(prog="neuvol")
+    add_commands(p.add_subparsers(dest="command", required=True))
+    return p
+
+
+def run(argv):
+    args = parser().parse_args(argv)
+    return args.func(args)
+
+
+def random_asset(path, dims=(20, 16, 12)):
+    cfg = NetworkConfig(channels=16, hidden_layers=2, latent_features=16, latent_res=(4, 4, 4))
+    rng = np.random.default_rng(0)
+    weights = [(rng.standard_normal((o, i)) / np.sqrt(i)).astype(np.float16) for o, i in cfg.layer_shapes()]
+    biases = [(0.1 * rng.standard_normal(o)).astype(np.float16) for o, _ in cfg.layer_shapes()]
+    biases[-1][:] = 0.5
+    grid = LatentGrid.quantise(rng.standard_normal((16, 4, 4, 4)).astype(np.float32))
+    save_asset(Asset(cfg, weights, biases, [grid], [0.0], (0.0, 1.0), dims), path)
+    return path
+
+
+def test_render_asset_to_exr_and_png(tmp_path, capsys):
+    asset = random_asset(tmp_path / "a.nvol")
+    out = tmp_path / "a.exr"
+    assert run(["render", str(asset), "-o", str(out), "--width", "24", "--height", "16", "--tf", "smoke",
+                "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["width"] == 24 and report["samples"] > 0 and report["coverage"] > 0.3
+    rgba, depth = load_exr(out)
+    assert rgba.shape == (16, 24, 4) and depth.shape == (16, 24) and rgba[..., 3].max() > 0
+    png = tmp_path / "a.png"
+    assert run(["render", str(asset), "-o", str(png), "--width", "24", "--height", "16", "--mode", "iso",
+                "--iso", "0.5", "--gradient", "adjoint", "--ortho"]) == 0
+    assert load_png(png).shape == (16, 24, 4)
+
+
+def test_render_with_camera_matrices_from_a_file(tmp_path):
+    asset = random_asset(tmp_path / "a.nvol")
+    view = np.eye(4)
+    view[:3, 3] = [-10.0, -8.0, -40.0]  # box of 20x16x12 centred in front of the camera
+    n, f = 0.1, 100.0  # OpenGL perspective, 53 degrees
+    proj = [[2.0, 0, 0, 0], [0, 2.0, 0, 0], [0, 0, (f + n) / (n - f), 2 * f * n / (n - f)], [0, 0, -1, 0]]
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"view_matrix": view.tolist(), "projection_matrix": proj}))
+    out = tmp_path / "m.exr"
+    assert run(["render", str(asset), "-o", str(out), "--camera", str(cam), "--width", "16", "--height", "16"]) == 0
+    rgba, _ = load_exr(out)
+    assert rgba[8, 8, 3] > 0 and rgba[0, 0, 3] == 0
+    cam.write_text("{}")
+    with pytest.raises(NeuvolError, match="view_matrix"):
+        run(["render", str(asset), "-o", str(out), "--camera", str(cam)])
+
+
+def test_user_mistakes_raise_neuvol_errors(tmp_path):
+    with pytest.raises(NeuvolError, match="no such file"):
+        run(["render", str(tmp_path / "missing.nvol"), "-o", str(tmp_path / "x.png")])
+    with pytest.raises(NeuvolError, match="exr or .png"):
+        run(["render", str(tmp_path / "missing.nvol"), "-o", str(tmp_path / "x.jpg")])
+    with pytest.raises(NeuvolError, match="no such transfer function"):
+        run(["render", str(tmp_path / "a.nvol"), "-o", str(tmp_path / "x.png"), "--tf", "nonexistent"])
+
+
+def test_render_volume_and_compare_with_itself(tmp_path, capsys):
+    pytest.importorskip("neuvol.core.volume_io")
+    out = tmp_path / "fuel.png"
+    assert run(["render", str(FUEL), "-o", str(out), "--width", "32", "--height", "32"]) == 0
+    assert load_png(out)[..., 3].max() > 0
+    capsys.readouterr()
+    # a volume against itself: the comparison machinery must report a perfect match
+    assert run(["compare-render", str(FUEL), str(FUEL), "--views", "2", "--width", "24", "--height", "24",
+                "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert len(summary["views"]) == 2 and summary["min_ssim"] == pytest.approx(1.0)
