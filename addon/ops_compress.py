@@ -10,10 +10,9 @@ import os
 from pathlib import Path
 
 import bpy
-import numpy as np
 
 from .objects import active_neural_object
-from .package import ROOT_DIR, user_dir
+from .package import ROOT_DIR
 from .preferences import TORCH_HINT, training_python
 from .reporting import reports_errors
 from .storage import asset_file, default_asset_path, forget_cached, sync_embedding
@@ -23,14 +22,9 @@ from .training import TrainingError, TrainingJob, cli_command, compress_args, fo
 JOBS: dict[str, TrainingJob] = {}
 
 
-def training_input(obj) -> str:
-    """A file the CLI reads as this object's source: the original file when it can, else a .npy.
-
-    A .raw file whose name does not spell the dims/type chosen at import is read here with them
-    and handed over as .npy, so the CLI never has to guess.
-    """
+def training_args(obj, output: str, ratio: float, time_limit: float, device: str, max_bytes: int) -> list[str]:
+    """CLI arguments that train on the object's source as it was imported (dims/type/grid)."""
     from ..core.errors import NeuvolError
-    from ..core.volume_io import parse_raw_name, read_volume
 
     s = obj.neuvol
     if not s.source_path:
@@ -38,18 +32,10 @@ def training_input(obj) -> str:
     path = bpy.path.abspath(s.source_path)
     if not os.path.isfile(path):
         raise NeuvolError(f"{path}: source volume not found")
-    if not path.lower().endswith(".raw"):
-        return path
-    dims, dtype = tuple(s.source_dims), s.source_dtype
-    parsed = parse_raw_name(path)
-    if parsed is not None and tuple(parsed[0]) == dims and str(parsed[1]) == dtype:
-        return path
-    volume = read_volume(path, shape=dims, dtype=dtype)
-    target = user_dir("cache") / f"{bpy.path.clean_name(obj.name)}_source.npy"
-    tmp = target.with_name(target.name + ".tmp.npy")
-    np.save(tmp, volume.data)
-    os.replace(tmp, target)
-    return str(target)
+    raw = path.lower().endswith(".raw")
+    return compress_args(path, output, ratio, time_limit, device, max_bytes=max_bytes,
+                         shape=tuple(s.source_dims) if raw else None, dtype=s.source_dtype if raw else "",
+                         grid=s.source_grid if path.lower().endswith(".vdb") else "")
 
 
 def start_job(obj, ratio: float, time_limit: float, device: str, max_bytes: int) -> tuple[TrainingJob, str]:
@@ -58,13 +44,11 @@ def start_job(obj, ratio: float, time_limit: float, device: str, max_bytes: int)
     python = training_python()
     if python is None:
         raise NeuvolError(TORCH_HINT)
-    source = training_input(obj)
     if not obj.neuvol.asset_path:
         obj.neuvol.asset_path = default_asset_path(obj)
     output = str(asset_file(obj))
+    args = training_args(obj, output, ratio, time_limit, device, max_bytes)
     Path(output).parent.mkdir(parents=True, exist_ok=True)
-    args = compress_args(source, output, ratio, time_limit, device, max_bytes=max_bytes,
-                         grid=obj.neuvol.source_grid if source.lower().endswith(".vdb") else "")
     job = TrainingJob(cli_command(python, ROOT_DIR, args), env=dict(os.environ)).start()
     JOBS[obj.name] = job
     s = obj.neuvol

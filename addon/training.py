@@ -39,12 +39,19 @@ def cli_command(python: str, root: str | os.PathLike, args: list[str]) -> list[s
 
 
 def compress_args(source: str, output: str, ratio: float, time_limit: float, device: str,
-                  max_bytes: int = 0, grid: str = "") -> list[str]:
-    """CLI arguments for one compression run with JSON-lines progress."""
-    args = ["compress", source, "-o", output, "--ratio", f"{ratio:g}", "--time-limit", f"{time_limit:g}",
-            "--device", device, "--progress", "jsonl"]
-    if max_bytes > 0:
-        args += ["--max-bytes", str(int(max_bytes))]
+                  max_bytes: int = 0, shape: tuple[int, int, int] | None = None, dtype: str = "",
+                  grid: str = "") -> list[str]:
+    """CLI arguments for one compression run with JSON-lines progress.
+
+    The size target is `max_bytes` when it is set (> 0), else `ratio` (the CLI takes one of them).
+    """
+    args = ["compress", source, "-o", output]
+    args += ["--max-bytes", str(int(max_bytes))] if max_bytes > 0 else ["--ratio", f"{ratio:g}"]
+    args += ["--time-limit", f"{time_limit:g}", "--device", device, "--progress", "jsonl"]
+    if shape is not None:
+        args += ["--shape", *(str(int(n)) for n in shape)]
+    if dtype:
+        args += ["--dtype", dtype]
     if grid:
         args += ["--grid", grid]
     return args

@@ -1,0 +1,129 @@
+"""Import a shared raw volume and a VDB, compress with the real CLI in a subprocess, decode to a
+native Volume object and render it with Cycles on the CPU."""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import MODULE, bpy, core_module, data_file
+
+pytestmark = pytest.mark.blender
+
+FUEL = "fuel_64x33x32_uint8.raw"
+
+
+def addon_module(name):
+    return sys.modules[f"{MODULE}.addon.{name}"]
+
+
+@pytest.fixture
+def volume_io(addon):
+    return core_module("volume_io")
+
+
+def test_raw_import_is_fitted_at_the_cursor_with_the_original_shown(blank, volume_io):
+    blank.scene.cursor.location = (1.0, 2.0, 3.0)
+    path = data_file(FUEL)
+    assert bpy.ops.neuvol.import_volume(filepath=str(path), size=2.0) == {"FINISHED"}
+    obj = blank.active_object
+    s = obj.neuvol
+    assert tuple(s.source_dims) == (64, 33, 32) and s.source_dtype == "uint8"
+    box = addon_module("placement").box_to_world(obj.matrix_world)
+    corners = box @ np.array([[0, 0, 0, 1], [1, 1, 1, 1.0]]).T
+    np.testing.assert_allclose(corners[:3, 1] - corners[:3, 0], [2.0, 2.0 * 33 / 64, 1.0], atol=1e-5)
+    np.testing.assert_allclose((corners[:3, 0] + corners[:3, 1]) / 2, [1, 2, 3], atol=1e-5)
+    original = s.original
+    assert original is not None and original.type == "VOLUME" and original.parent == obj
+    original.data.grids.load()
+    assert original.data.grids["density"] is not None
+    # The preview VDB's bounding box is the neural object's box.
+    from mathutils import Vector
+
+    bound = np.array([original.matrix_world @ Vector(c) for c in original.bound_box])
+    np.testing.assert_allclose(bound.min(0), corners[:3, 0], atol=2e-2)
+    np.testing.assert_allclose(bound.max(0), corners[:3, 1], atol=2e-2)
+
+
+def test_raw_dims_are_prefilled_from_the_file_name(addon, volume_io):
+    props = SimpleProps(filepath=str(data_file(FUEL)))
+    assert addon_module("ops_import").NEUVOL_OT_import_volume.check(props, None) is True
+    assert tuple(props.dims) == (64, 33, 32) and props.dtype == "uint8"
+
+
+class SimpleProps:
+    def __init__(self, filepath):
+        self.filepath, self.dims, self.dtype = filepath, (0, 0, 0), "auto"
+
+
+def test_compress_decode_and_cycles_render(blank, volume_io, tmp_path):
+    pytest.importorskip("torch")
+    core_module("cli")
+    path = data_file(FUEL)
+    bpy.ops.neuvol.import_volume(filepath=str(path))
+    obj = blank.active_object
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "scene.blend"))
+    assert bpy.ops.neuvol.compress(ratio=4, time_limit=2, device="cpu") == {"FINISHED"}
+    s = obj.neuvol
+    assert s.asset_path == "//fuel.nvol" and (tmp_path / "fuel.nvol").is_file()
+    assert s.asset_bytes == (tmp_path / "fuel.nvol").stat().st_size
+    assert s.achieved_ratio > 3 and s.psnr_db > 5 and not s.training and s.progress == 1.0
+    assert s.original.hide_render
+
+    assert bpy.ops.neuvol.decode_to_volume(resolution=(16, 12, 8)) == {"FINISHED"}
+    decoded = s.decoded
+    assert decoded.type == "VOLUME" and decoded.parent == obj
+    back = volume_io.read_volume(bpy.path.abspath(decoded.data.filepath))
+    assert back.dims == (16, 12, 8)
+    assert 0.0 <= back.data.min() and back.data.max() <= 1.0 and back.data.max() > 0.1
+
+    scene = blank.scene
+    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    scene.collection.objects.link(cam)
+    cam.location = (0.0, -6.0, 0.0)
+    cam.rotation_euler = (np.pi / 2, 0.0, 0.0)
+    scene.camera = cam
+    obj.location = (0.0, 0.0, 0.0)
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.samples = 2
+    scene.render.resolution_x, scene.render.resolution_y = 16, 12
+    scene.render.film_transparent = True
+    scene.render.image_settings.file_format = "OPEN_EXR"
+    scene.render.filepath = str(tmp_path / "cycles.exr")
+    bpy.ops.render.render(write_still=True)
+    from neuvol.core.image_io import load_exr
+
+    rgba, _ = load_exr(tmp_path / "cycles.exr")
+    assert rgba[..., 3].max() > 0.01, "the decoded volume should show in Cycles"
+
+
+def test_vdb_import_and_from_volume_object(blank, volume_io, tmp_path):
+    from neuvol.core.volume import Volume
+
+    data = np.zeros((6, 5, 4), dtype=np.float32)
+    data[2:4, 1:4, 1:3] = 1.0
+    i2w = np.diag([0.5, 0.5, 0.5, 1.0])
+    i2w[:3, 3] = (1.0, 0.0, -1.0)
+    vdb = tmp_path / "blob.vdb"
+    volume_io.write_volume(str(vdb), Volume(data, index_to_world=i2w), grid_name="density")
+
+    assert bpy.ops.neuvol.import_volume(filepath=str(vdb)) == {"FINISHED"}
+    obj = blank.active_object
+    assert tuple(obj.neuvol.source_dims) == (4, 5, 6) and obj.neuvol.source_grid == "density"
+    np.testing.assert_allclose(addon_module("placement").box_to_world(obj.matrix_world),
+                               Volume(data, index_to_world=i2w).normalised_to_world(), atol=1e-5)
+    original = obj.neuvol.original
+    np.testing.assert_allclose(np.array(original.matrix_world), np.eye(4), atol=1e-6)
+
+    native = bpy.data.objects.new("native", bpy.data.volumes.new("native"))
+    native.data.filepath = str(vdb)
+    blank.scene.collection.objects.link(native)
+    native.location = (0.0, 3.0, 0.0)
+    blank.view_layer.objects.active = native
+    assert bpy.ops.neuvol.from_volume_object() == {"FINISHED"}
+    made = blank.active_object
+    assert made.neuvol.is_neural and made.neuvol.original == native
+    want = np.array(native.matrix_world) @ Volume(data, index_to_world=i2w).normalised_to_world()
+    np.testing.assert_allclose(addon_module("placement").box_to_world(made.matrix_world), want, atol=1e-5)
