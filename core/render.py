@@ -170,7 +170,7 @@ def _render_pass(setup: MarchSetup, camera: Camera, inv_box: np.ndarray, setting
     return rgba, depth, samples, not cancelled
 
 
-def render(field: Field, camera: Camera, tf: TransferFunction, settings: RenderSettings = RenderSettings(),
+def render(field: Field, camera: Camera, tf: TransferFunction, settings: RenderSettings | None = None,
            box_to_world: np.ndarray = np.eye(4), progress: Progress | None = None) -> RenderResult:
     """Render `field`, whose normalised box sits at `box_to_world` (normalised [0,1]^3 -> world,
     e.g. object_matrix @ volume.normalised_to_world()), as seen by `camera`.
@@ -180,6 +180,7 @@ def render(field: Field, camera: Camera, tf: TransferFunction, settings: RenderS
     has complete=False.
     """
     start = time.perf_counter()
+    settings = settings if settings is not None else RenderSettings()
     settings.validate()
     m = _check_box(box_to_world)
     inv_box = np.linalg.inv(m)
