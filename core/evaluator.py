@@ -121,6 +121,8 @@ def decode(asset: Asset, dims: tuple[int, int, int] | None = None, time: float |
 class AssetField:
     """The renderer's Field protocol (core/field.py) over an asset at one time."""
 
+    parallel = True  # the compiled kernels use every core within one call
+
     def __init__(self, asset: Asset, time: float | None = None):
         self.asset = asset
         self.time = time

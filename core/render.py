@@ -202,7 +202,7 @@ def render(field: Field, camera: Camera, tf: TransferFunction, settings: RenderS
         brick=field.bricks.brick if skip is not None else 1,
         inv_box3=inv_box[:3, :3], box_to_world=m, view_row=camera.view_matrix[2].copy(),
         material=settings.material)
-    threads = settings.threads or os.cpu_count() or 1
+    threads = 1 if getattr(field, "parallel", False) else (settings.threads or os.cpu_count() or 1)
     total = 0
     w, h = camera.width, camera.height
     if progress is not None and settings.preview_scale > 1:

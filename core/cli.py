@@ -1,0 +1,266 @@
+"""The `neuvol` command line: compress, decode, info, evaluate (+ render, compare-render,
+cuda-check from their own modules).
+
+User mistakes (NeuvolError) print one line `neuvol: error: ...` and exit 2 without a traceback;
+nothing is written unless the whole command succeeded.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .errors import NeuvolError
+
+DTYPE_CHOICES = ("uint8", "uint16", "int16", "float32", "float64")
+
+
+def _volume_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("reading volumes (when the file name does not say)")
+    g.add_argument("--shape", type=int, nargs=3, metavar=("X", "Y", "Z"), help="dims of a .raw file, x fastest")
+    g.add_argument("--dtype", choices=DTYPE_CHOICES, help="voxel type of a .raw file")
+    g.add_argument("--byteorder", choices=("little", "big"), default="little", help="byte order of a .raw file")
+    g.add_argument("--grid", help="VDB grid name (default: density, or the only float grid)")
+
+
+def _read(path: str, args) -> "Volume":  # noqa: F821
+    from .volume_io import read_volume
+
+    return read_volume(path, shape=tuple(args.shape) if args.shape else None, dtype=args.dtype,
+                       byteorder=args.byteorder, grid=args.grid)
+
+
+def _print(args, record: dict, text: str) -> None:
+    print(json.dumps(record, indent=2) if args.json else text)
+
+
+# -- compress ------------------------------------------------------------------------------------
+def cmd_compress(args) -> int:
+    from .asset import save_asset
+    from .compress import CompressSettings, compress
+    from .config import NetworkConfig
+    from .progress_bar import JsonLines, ProgressBar
+
+    out = Path(args.output)
+    if out.suffix.lower() != ".nvol":
+        raise NeuvolError(f"{out}: the output must end in .nvol")
+    if not out.parent.exists():
+        raise NeuvolError(f"{out}: directory {out.parent} does not exist")
+    volume = _read(args.input, args)
+    network = NetworkConfig(channels=args.channels, hidden_layers=args.layers,
+                            latent_features=args.latent_features, activation=args.activation)
+    settings = CompressSettings(ratio=args.ratio, max_bytes=args.max_bytes, network=network,
+                                epochs=args.epochs, time_limit=args.time_limit, lr=args.lr, loss=args.loss,
+                                sampling=args.sampling, seed=args.seed, device=args.device,
+                                threads=args.threads)
+    reporter = {"bar": ProgressBar(), "jsonl": JsonLines(), "none": None}[args.progress]
+    if args.progress == "bar" and (args.json or not sys.stderr.isatty()):
+        reporter = None
+    stop = {"requested": False}
+
+    def on_signal(signum, frame):
+        if stop["requested"]:  # second Ctrl-C: give up without saving
+            raise KeyboardInterrupt
+        stop["requested"] = True
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        result = compress(volume, settings, progress=reporter, should_stop=lambda: stop["requested"])
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if reporter is not None:
+            reporter.close()
+    save_asset(result.asset, out)
+    summary = {**result.summary(), "output": str(out), "input": args.input}
+    if args.progress == "jsonl":
+        JsonLines().emit({"event": "done", **summary})
+    elif args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(f"{out}: {summary['asset_bytes']} bytes, ratio 1:{result.ratio:.1f}, PSNR {result.psnr_db:.2f} dB, "
+              f"{result.epochs} epochs in {result.train_seconds:.0f} s ({result.stopped})")
+    return 0
+
+
+# -- info / decode / evaluate ----------------------------------------------------------------------
+def _asset_summary(path: str, asset) -> dict:
+    h = asset.header
+    q = h.get("quality", {})
+    t = h.get("training", {})
+    src = h.get("source", {})
+    size = Path(path).stat().st_size
+    return {
+        "file": path,
+        "asset_bytes": size,
+        "original_bytes": src.get("bytes"),
+        "ratio": round(src["bytes"] / size, 3) if src.get("bytes") else None,
+        "psnr_db": q.get("psnr_db"),
+        "max_abs_error": q.get("max_abs_error"),
+        "train_seconds": t.get("seconds"),
+        "epochs": t.get("epochs"),
+        "dims": list(asset.dims),
+        "value_range": list(asset.value_range),
+        "voxel_size": [float(v) for v in np.linalg.norm(asset.index_to_world[:3, :3], axis=0)],
+        "keyframes": asset.keyframes,
+        "network": asset.config.to_dict(),
+        "source": src,
+        "training": t,
+        "created": h.get("created"),
+    }
+
+
+def cmd_info(args) -> int:
+    from .asset import load_asset
+
+    asset = load_asset(args.asset)
+    s = _asset_summary(args.asset, asset)
+    n = s["network"]
+    text = "\n".join([
+        f"{args.asset}: neuvol asset, {s['asset_bytes']} bytes",
+        f"  volume    {s['dims'][0]}x{s['dims'][1]}x{s['dims'][2]} from {s['source'].get('name') or '?'} "
+        f"({s['source'].get('dtype', '?')}, {s['original_bytes']} bytes), ratio 1:{s['ratio']}",
+        f"  quality   PSNR {s['psnr_db']} dB, max abs error {s['max_abs_error']}",
+        f"  network   {n['hidden_layers']}x{n['channels']} {n['activation']}, latent grid "
+        f"{'x'.join(map(str, n['latent_res']))}x{n['latent_features']}, {len(s['keyframes'])} keyframe(s)",
+        f"  training  {s['epochs']} epochs, {s['train_seconds']} s ({s['training'].get('stopped', '?')})",
+    ])
+    _print(args, s, text)
+    return 0
+
+
+def cmd_decode(args) -> int:
+    from .asset import load_asset
+    from .evaluator import decode
+    from .volume import Volume
+    from .volume_io import write_volume
+
+    asset = load_asset(args.asset)
+    dims = tuple(args.resolution) if args.resolution else tuple(asset.dims)
+    out = Path(args.output)
+    data = decode(asset, dims)
+    dtype = args.dtype or ("float32" if out.suffix.lower() == ".vdb" else asset.header.get("source", {}).get("dtype", "float32"))
+    if np.issubdtype(np.dtype(dtype), np.integer):
+        info = np.iinfo(dtype)
+        data = np.clip(np.rint(data), info.min, info.max)
+    data = data.astype(dtype)
+    # A different resolution covers the same box: scale the index axes accordingly.
+    m = np.array(asset.normalised_to_world())
+    u_from_index = np.eye(4)
+    u_from_index[:3, :3] = np.diag(1.0 / np.array(dims, dtype=np.float64))
+    u_from_index[:3, 3] = 0.5 / np.array(dims, dtype=np.float64)
+    write_volume(out, Volume(data, m @ u_from_index, args.asset))
+    _print(args, {"output": str(out), "dims": list(dims), "dtype": dtype},
+           f"{out}: {dims[0]}x{dims[1]}x{dims[2]} {dtype}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from .asset import load_asset
+    from .evaluator import decode
+    from .metrics import max_abs_error, psnr
+
+    asset = load_asset(args.asset)
+    volume = _read(args.reference, args)
+    if tuple(volume.dims) != tuple(asset.dims):
+        raise NeuvolError(f"{args.reference}: dims {volume.dims} differ from the asset's {tuple(asset.dims)}")
+    ref = volume.data.astype(np.float32)
+    lo, hi = float(ref.min()), float(ref.max())
+    decoded = decode(asset)
+    size = Path(args.asset).stat().st_size
+    s = _asset_summary(args.asset, asset)
+    record = {
+        "psnr_db": round(psnr(ref, decoded, hi - lo), 3),
+        "max_abs_error": max_abs_error(ref, decoded),
+        "ratio": round(volume.nbytes / size, 3),
+        "asset_bytes": size,
+        "original_bytes": volume.nbytes,
+        "train_seconds": s["train_seconds"],
+        "epochs": s["epochs"],
+        "data_range": [lo, hi],
+    }
+    _print(args, record, f"{args.asset} vs {args.reference}: PSNR {record['psnr_db']:.2f} dB, max abs error "
+                         f"{record['max_abs_error']:.4g}, ratio 1:{record['ratio']:.1f}")
+    return 0
+
+
+# -- parser --------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    from .config import ACTIVATIONS
+
+    p = argparse.ArgumentParser(prog="neuvol", description="Compress volumes into fV-SRN neural assets and render them.")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    c = sub.add_parser("compress", help="train an asset from a volume (.raw, .npy, .vdb)")
+    c.add_argument("input")
+    c.add_argument("-o", "--output", required=True, help="asset file (.nvol)")
+    size = c.add_mutually_exclusive_group()
+    size.add_argument("--ratio", type=float, help="target compression ratio (source bytes / asset bytes)")
+    size.add_argument("--max-bytes", type=int, help="largest asset file size in bytes")
+    c.add_argument("--time-limit", type=float, help="seconds of training; stops cleanly and keeps the best model")
+    c.add_argument("--epochs", type=int, help="epochs (default 200, or unlimited within --time-limit)")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    c.add_argument("--threads", type=int, help="CPU threads for training (default: all cores)")
+    c.add_argument("--lr", type=float, default=0.01, help="Adam learning rate (paper: 0.01)")
+    c.add_argument("--loss", choices=("l1", "l2"), default="l1")
+    c.add_argument("--sampling", choices=("uniform", "density", "adaptive"), default="uniform",
+                   help="training positions: uniform, density-weighted, or adaptive on the error")
+    n = c.add_argument_group("network (defaults: the paper's recommended 3x32 + output, F=16)")
+    n.add_argument("--channels", type=int, default=32)
+    n.add_argument("--layers", type=int, default=3, help="hidden layers")
+    n.add_argument("--latent-features", type=int, default=16)
+    n.add_argument("--activation", choices=ACTIVATIONS, default="snakealt")
+    c.add_argument("--progress", choices=("bar", "jsonl", "none"), default="bar",
+                   help="bar on a terminal's stderr, or JSON lines on stdout for programs")
+    c.add_argument("--json", action="store_true", help="print the summary as JSON")
+    _volume_args(c)
+    c.set_defaults(func=cmd_compress)
+
+    i = sub.add_parser("info", help="describe an asset")
+    i.add_argument("asset")
+    i.add_argument("--json", action="store_true")
+    i.set_defaults(func=cmd_info)
+
+    d = sub.add_parser("decode", help="decode an asset to a dense volume (.raw, .npy, .vdb)")
+    d.add_argument("asset")
+    d.add_argument("-o", "--output", required=True)
+    d.add_argument("--resolution", type=int, nargs=3, metavar=("X", "Y", "Z"), help="default: the source dims")
+    d.add_argument("--dtype", choices=DTYPE_CHOICES, help="default: the source dtype (float32 for .vdb)")
+    d.add_argument("--json", action="store_true")
+    d.set_defaults(func=cmd_decode)
+
+    e = sub.add_parser("evaluate", help="PSNR and max error of an asset against the original volume")
+    e.add_argument("asset")
+    e.add_argument("reference")
+    e.add_argument("--json", action="store_true")
+    _volume_args(e)
+    e.set_defaults(func=cmd_evaluate)
+
+    from . import cli_render
+
+    cli_render.add_commands(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "command", None) == "compress" and args.epochs is None:
+        args.epochs = 1_000_000 if args.time_limit else 200
+    try:
+        return int(args.func(args) or 0)
+    except NeuvolError as e:
+        print(f"neuvol: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("neuvol: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
