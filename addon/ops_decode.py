@@ -30,7 +30,8 @@ def volume_material(name: str):
     material = bpy.data.materials.get(name)
     if material is None:
         material = bpy.data.materials.new(name)
-        material.use_nodes = True
+        if bpy.app.version < (5, 0, 0):  # 5.0 materials always have nodes (and deprecate the flag)
+            material.use_nodes = True
         nodes = material.node_tree.nodes
         for node in list(nodes):
             nodes.remove(node)

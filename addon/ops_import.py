@@ -7,6 +7,7 @@ at the 3D cursor, a VDB keeps its own transform, an .nvol asset its stored one.
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import bpy
@@ -95,7 +96,7 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
         if not os.path.isfile(path):
             raise NeuvolError(f"{path}: no such file")
         ext = Path(path).suffix.lower()
-        name = Path(path).stem
+        name = re.sub(r"_\d+x\d+x\d+_[a-z0-9]+$", "", Path(path).stem) or Path(path).stem  # fuel_64x33x32_uint8 -> fuel
         if ext == ".nvol":
             obj = self._import_asset(context, path, name)
         elif ext == ".vdb":
@@ -168,7 +169,7 @@ class NEUVOL_OT_from_volume_object(bpy.types.Operator):
             raise NeuvolError(f"{original.name}: the volume has no VDB file on disk (unpack it first)")
         path = bpy.path.abspath(volume.filepath)
         volume.grids.load()
-        grid = volume.grids.active.name if len(volume.grids) else ""
+        grid = volume.grids[volume.grids.active_index].name if len(volume.grids) else ""
         source = read_volume(path, grid=grid or None)
         n2w = np.array(original.matrix_world) @ source.normalised_to_world()
         obj = create_neural_object(context, original.name + " neural", n2w)

@@ -38,12 +38,12 @@ def test_raw_import_is_fitted_at_the_cursor_with_the_original_shown(blank, volum
     assert original is not None and original.type == "VOLUME" and original.parent == obj
     original.data.grids.load()
     assert original.data.grids["density"] is not None
-    # The preview VDB's bounding box is the neural object's box.
-    from mathutils import Vector
-
-    bound = np.array([original.matrix_world @ Vector(c) for c in original.bound_box])
-    np.testing.assert_allclose(bound.min(0), corners[:3, 0], atol=2e-2)
-    np.testing.assert_allclose(bound.max(0), corners[:3, 1], atol=2e-2)
+    # The preview VDB's voxel centres land on the neural object's voxel centres.
+    grid = original.data.grids["density"]
+    index_to_world = np.array(original.matrix_world) @ np.array(grid.matrix_object)
+    want = box @ np.array([[0.5 / 64, 0.5 / 33, 0.5 / 32, 1], [63.5 / 64, 32.5 / 33, 31.5 / 32, 1]]).T
+    got = index_to_world @ np.array([[0, 0, 0, 1], [63, 32, 31, 1.0]]).T
+    np.testing.assert_allclose(got, want, atol=1e-5)
 
 
 def test_raw_dims_are_prefilled_from_the_file_name(addon, volume_io):
@@ -102,12 +102,12 @@ def test_compress_decode_and_cycles_render(blank, volume_io, tmp_path):
 def test_vdb_import_and_from_volume_object(blank, volume_io, tmp_path):
     from neuvol.core.volume import Volume
 
-    data = np.zeros((6, 5, 4), dtype=np.float32)
+    data = np.full((6, 5, 4), 0.1, dtype=np.float32)  # no zero voxels: VDB keeps the full box
     data[2:4, 1:4, 1:3] = 1.0
     i2w = np.diag([0.5, 0.5, 0.5, 1.0])
     i2w[:3, 3] = (1.0, 0.0, -1.0)
     vdb = tmp_path / "blob.vdb"
-    volume_io.write_volume(str(vdb), Volume(data, index_to_world=i2w), grid_name="density")
+    volume_io.write_volume(str(vdb), data, index_to_world=i2w, grid_name="density")
 
     assert bpy.ops.neuvol.import_volume(filepath=str(vdb)) == {"FINISHED"}
     obj = blank.active_object
