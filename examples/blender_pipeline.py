@@ -63,6 +63,12 @@ def main() -> int:
 
     bpy.ops.neuvol.decode_to_volume()
     print(f"decoded to native Volume object {s.decoded.name}: {s.decoded.data.filepath}")
+    # Normalised density 0..1 over a 2-unit box is thin smoke; thicken it for the picture.
+    s.decoded.data.materials[0].node_tree.nodes["Principled Volume"].inputs["Density"].default_value = 20.0
+    sun = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN"))
+    sun.data.energy = 5.0
+    sun.rotation_euler = (0.6, 0.2, 0.8)
+    scene.collection.objects.link(sun)
     scene.render.engine = "CYCLES"
     scene.cycles.device = "CPU"
     scene.cycles.samples = 8
