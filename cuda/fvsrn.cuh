@@ -453,7 +453,7 @@ __device__ __forceinline__ float network_adjoint(const Warp& w, float3 u, const 
   return y;
 }
 
-// Network output and gradient by central differences of step h (per axis, in u units): seven
+// Clamped density and its gradient by central differences of step h (per axis, in u units): seven
 // evaluations in a loop that is kept rolled, so the network body exists once in the code.
 __device__ __forceinline__ float network_fd(const Warp& w, float3 u, const Latent& lat, float3 h, float3& grad) {
   float y = 0.f, gx = 0.f, gy = 0.f, gz = 0.f;
@@ -465,7 +465,7 @@ __device__ __forceinline__ float network_fd(const Warp& w, float3 u, const Laten
     if (axis == 0) q.x += sgn * h.x;
     if (axis == 1) q.y += sgn * h.y;
     if (axis == 2) q.z += sgn * h.z;
-    const float r = network(w, q, lat);
+    const float r = fminf(fmaxf(network(w, q, lat), 0.f), 1.f);  // of the clamped field, as on the CPU
     if (e == 0) y = r;
     if (axis == 0) gx += sgn * r;
     if (axis == 1) gy += sgn * r;
