@@ -42,7 +42,7 @@ static_assert(L >= 1, "at least one hidden layer");
 
 // ---- shared-memory layout (bytes); core/cuda_backend.py:SmemLayout mirrors it ----
 // W_l: C rows of (in_l + 8) halves (8 halves of padding keep the fragment loads conflict-free),
-// W_out: 8 rows (row 0 real, 1..7 zero) of C + 8 halves, [adjoint: W_l^T: in_l rows of C + 8],
+// W_out: 8 rows (row 0 real, 1..7 zero) of C + 8 halves,
 // biases: float[L*C + 4] (b_out at L*C), then the latent affine decode float[4][F] and the warps.
 __host__ __device__ constexpr int layer_in(int l) { return l == 0 ? IN0 : C; }
 __host__ __device__ constexpr u64 off_w(int l) {
@@ -51,13 +51,7 @@ __host__ __device__ constexpr u64 off_w(int l) {
   return o;
 }
 constexpr u64 OFF_WOUT = off_w(L);
-constexpr u64 OFF_WT0 = OFF_WOUT + 8ull * (C + 8) * 2;
-__host__ __device__ constexpr u64 off_wt(int l) {
-  u64 o = OFF_WT0;
-  for (int j = 0; j < l; ++j) o += (u64)layer_in(j) * (C + 8) * 2;
-  return o;
-}
-constexpr u64 OFF_BIAS = ADJOINT ? off_wt(L) : OFF_WT0;
+constexpr u64 OFF_BIAS = OFF_WOUT + 8ull * (C + 8) * 2;
 constexpr u64 BLOB_BYTES = OFF_BIAS + (u64)(L * C + 4) * 4;
 constexpr u64 OFF_AFFINE = BLOB_BYTES;
 constexpr u64 AFFINE_BYTES = (u64)(F > 0 ? 4 * F : 4) * 4;
@@ -95,6 +89,16 @@ __device__ __forceinline__ float h2f(u16 h) {
 __device__ __forceinline__ u32 lds32(const u16* p) {
   u32 r;
   asm volatile("ld.shared.b32 %0, [%1];" : "=r"(r) : "r"((u32)__cvta_generic_to_shared(p)));
+  return r;
+}
+
+// Two halves from two addresses packed as (lo, hi): a B fragment taken down a column.
+__device__ __forceinline__ u32 lds16x2(const u16* lo, const u16* hi) {
+  u16 a, b;
+  asm volatile("ld.shared.u16 %0, [%1];" : "=h"(a) : "r"((u32)__cvta_generic_to_shared(lo)));
+  asm volatile("ld.shared.u16 %0, [%1];" : "=h"(b) : "r"((u32)__cvta_generic_to_shared(hi)));
+  u32 r;
+  asm("mov.b32 %0, {%1, %2};" : "=r"(r) : "h"(a), "h"(b));
   return r;
 }
 
@@ -325,21 +329,25 @@ __device__ __forceinline__ void load_delta(u32 (&a)[4], const u32* slot, int mt,
   a[3] = lds32(base + 192);
 }
 
-// One backward step through layer l: G = delta_l W_l (samples x IN), B from W_l^T in smem.
+// One backward step through layer l: G = delta_l W_l (samples x IN).
 // With LAST the result dy/dv goes to the warp's float staging rows, otherwise it becomes
 // delta_{l-1} = G * act'(pre_{l-1}) in slot l-1.
 template <int IN, bool LAST>
-__device__ __forceinline__ void dense_back(const Warp& w, u64 wtoff, const u32* slot, u32* slot_prev) {
+__device__ __forceinline__ void dense_back(const Warp& w, u64 woff, const u32* slot, u32* slot_prev) {
   const int g = w.lane >> 2, t = w.lane & 3;
-  const u16* WT = (const u16*)(w.smem + wtoff);
+  // B(k = output channel, n = input channel) = W[k][n]: a column of the row-major W, read as
+  // pairs of 16-bit loads (no transposed copy, which would not fit the wide networks' shared memory).
+  constexpr int LDW = IN + 8;
+  const u16* W = (const u16*)(w.smem + woff);
   float* gout = (float*)w.stage;
 #pragma unroll
   for (int nt = 0; nt < IN / 8; ++nt) {
-    const u16* wrow = WT + (nt * 8 + g) * (C + 8) + 2 * t;
+    const u16* wcol = W + nt * 8 + g + 2 * t * LDW;
     float d[2][4] = {{0.f, 0.f, 0.f, 0.f}, {0.f, 0.f, 0.f, 0.f}};
 #pragma unroll
     for (int kt = 0; kt < C / 16; ++kt) {
-      const u32 b[2] = {lds32(wrow + 16 * kt), lds32(wrow + 16 * kt + 8)};
+      const u16* w0 = wcol + 16 * kt * LDW;
+      const u32 b[2] = {lds16x2(w0, w0 + LDW), lds16x2(w0 + 8 * LDW, w0 + 9 * LDW)};
 #pragma unroll
       for (int mt = 0; mt < 2; ++mt) {
         u32 a[4];
@@ -399,8 +407,8 @@ __device__ __forceinline__ float network_adjoint(const Warp& w, float3 u, const 
   }
 #pragma unroll 1
   for (int l = L - 1; l >= 1; --l)
-    dense_back<C, false>(w, off_wt(l), w.save + l * (C / 2) * 32, w.save + (l - 1) * (C / 2) * 32);
-  dense_back<IN0, true>(w, off_wt(0), w.save, nullptr);
+    dense_back<C, false>(w, off_w(l), w.save + l * (C / 2) * 32, w.save + (l - 1) * (C / 2) * 32);
+  dense_back<IN0, true>(w, off_w(0), w.save, nullptr);
   __syncwarp();
   // Chain rule through the encoding, in the sample's own lane.
   const float* G = (const float*)w.stage + w.lane * LDG;

@@ -45,3 +45,6 @@ extern "C" __global__ void __launch_bounds__(NV_WARPS * 32) fvsrn_sample(const S
     }
   }
 }
+
+// Read back by core/cuda_backend.py from the PTX: its ctypes mirror must have this size.
+extern "C" __constant__ u64 nv_params_size = sizeof(SampleParams);
