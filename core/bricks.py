@@ -38,14 +38,24 @@ def brick_grid_bytes(dims: tuple[int, int, int], brick: int = DEFAULT_BRICK) -> 
     return bz * by * bx * 2
 
 
+def _dilate(v: np.ndarray, op) -> np.ndarray:
+    """3x3x3 min or max filter with edge clamping, one axis at a time (numpy only, so Blender's
+    Python needs no scipy)."""
+    out = v
+    for axis in range(3):
+        p = np.pad(out, [(1, 1) if a == axis else (0, 0) for a in range(3)], mode="edge")
+        n = out.shape[axis]
+        take = lambda start: np.take(p, np.arange(start, start + n), axis=axis)
+        out = op(op(take(0), take(1)), take(2))
+    return out
+
+
 def compute_brick_grid(values: np.ndarray, brick: int = DEFAULT_BRICK) -> BrickGrid:
     """Brick ranges of a normalised (Z, Y, X) field sampled at voxel centres."""
     v = np.asarray(values, dtype=np.float32)
     # Dilate by one voxel so each brick covers the samples trilinear filtering mixes into it.
-    from scipy.ndimage import maximum_filter, minimum_filter
-
-    vmin = minimum_filter(v, size=3, mode="nearest")
-    vmax = maximum_filter(v, size=3, mode="nearest")
+    vmin = _dilate(v, np.minimum)
+    vmax = _dilate(v, np.maximum)
     shape = brick_grid_shape((v.shape[2], v.shape[1], v.shape[0]), brick)
     pad = [(0, s * brick - n) for s, n in zip(shape, v.shape)]
     vmin = np.pad(vmin, pad, mode="edge")

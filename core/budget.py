@@ -12,23 +12,28 @@ from .bricks import brick_grid_bytes
 from .config import NetworkConfig
 from .errors import NeuvolError
 
-# Prefix + compressed JSON header; measured ~1.0-1.4 KB with full training statistics.
-HEADER_RESERVE = 2048
+# Prefix + compressed JSON header: measured 0.7-0.8 KB with full training statistics.
+HEADER_RESERVE = 1024
+# The empty-space-skipping brick grid may take this share of a budget; bricks grow until it fits.
+BRICK_SHARE = 0.03
+BRICK_SIZES = (8, 16, 32, 64)
 
 
-def asset_bytes(cfg: NetworkConfig, dims: tuple[int, int, int], keyframes: int = 1) -> int:
-    """Upper bound of the asset file size for this network (header at its reserve)."""
-    rx, ry, rz = cfg.latent_res
-    f = cfg.latent_features
-    grids = keyframes * (f * rx * ry * rz + f * 8)
-    return HEADER_RESERVE + 2 * cfg.parameter_count() + grids + brick_grid_bytes(dims)
+def choose_brick(dims: tuple[int, int, int], max_bytes: int | None) -> int:
+    """Smallest brick edge whose min/max grid stays within BRICK_SHARE of the budget."""
+    if max_bytes is None:
+        return BRICK_SIZES[0]
+    for b in BRICK_SIZES:
+        if brick_grid_bytes(dims, b) <= BRICK_SHARE * max_bytes:
+            return b
+    return BRICK_SIZES[-1]
 
 
-def fit_latent_res(base: NetworkConfig, dims: tuple[int, int, int], max_bytes: int, keyframes: int = 1,
-                   source: str = "") -> NetworkConfig:
+def fit_latent_res(base: NetworkConfig, dims: tuple[int, int, int], max_bytes: int, brick: int,
+                   keyframes: int = 1, source: str = "") -> NetworkConfig:
     """The largest aspect-preserving latent grid for which the whole asset fits max_bytes."""
     fixed = (HEADER_RESERVE + 2 * base.parameter_count() + keyframes * base.latent_features * 8
-             + brick_grid_bytes(dims))
+             + brick_grid_bytes(dims, brick))
     per_texel = keyframes * base.latent_features
     budget = max_bytes - fixed
     where = f"{source}: " if source else ""

@@ -15,8 +15,8 @@ from typing import Callable
 import numpy as np
 
 from .asset import Asset, LatentGrid, load_asset_bytes
-from .bricks import DEFAULT_BRICK, compute_brick_grid
-from .budget import HEADER_RESERVE, fit_latent_res
+from .bricks import compute_brick_grid
+from .budget import HEADER_RESERVE, choose_brick, fit_latent_res
 from .config import NetworkConfig
 from .errors import NeuvolError
 from .evaluator import decode_normalised
@@ -127,8 +127,9 @@ def compress(volume: Volume, settings: CompressSettings,
     data, value_range = normalise(volume)
     limit = target_bytes(settings, volume.nbytes)
     cfg = settings.network
+    brick = choose_brick(volume.dims, limit)
     if limit is not None:
-        cfg = fit_latent_res(cfg, volume.dims, limit, source=volume.source)
+        cfg = fit_latent_res(cfg, volume.dims, limit, brick, source=volume.source)
     ts = TrainSettings(epochs=settings.epochs, time_limit=settings.time_limit, lr=settings.lr,
                        loss=settings.loss, batch_size=settings.batch_size, sampling=settings.sampling,
                        seed=settings.seed, device=settings.device, threads=settings.threads)
@@ -144,7 +145,7 @@ def compress(volume: Volume, settings: CompressSettings,
     }
     asset = build_asset(result.model, cfg, volume, value_range, header)
     decoded = decode_normalised(asset)
-    asset.bricks = compute_brick_grid(decoded, DEFAULT_BRICK)
+    asset.bricks = compute_brick_grid(decoded, brick)
     m = mse(data, decoded) * (value_range[1] - value_range[0]) ** 2
     p = psnr_from_mse(m, value_range[1] - value_range[0])
     err = max_abs_error(data, decoded) * (value_range[1] - value_range[0])

@@ -1,9 +1,9 @@
 """The trainable fV-SRN network in PyTorch (docs/model.md is the definition).
 
 Only the trainer imports this module, so torch stays a training-only dependency. The latent grid
-is interpolated with `embedding_bag` (8 weighted rows per sample) instead of `grid_sample`: on the
-CPU its backward pass is a plain scatter-add and several times faster than grid_sample's, which
-dominated a training step when profiled.
+interpolation (8 weighted texel rows per sample) has its own autograd function: `embedding_bag`
+forward, and an `index_add_` backward, which profiled ~1.7x faster on the CPU than
+embedding_bag's sort-based backward — the single largest cost of a training step.
 """
 from __future__ import annotations
 
@@ -50,6 +50,29 @@ def trilinear_corners(u: torch.Tensor, res: tuple[int, int, int]) -> tuple[torch
         dim=1,
     )
     return idx, w
+
+
+class _LatentInterp(torch.autograd.Function):
+    """sum_k w[n, k] * table[idx[n, k]] with a scatter-add backward for the table."""
+
+    @staticmethod
+    def forward(ctx, table, idx, w):
+        ctx.save_for_backward(idx, w)
+        ctx.saved_table = (table,)
+        ctx.rows = table.shape[0]
+        return nn.functional.embedding_bag(idx, table.detach(), per_sample_weights=w, mode="sum")
+
+    @staticmethod
+    def backward(ctx, grad):
+        idx, w = ctx.saved_tensors
+        table, = ctx.saved_table
+        gtable = gw = None
+        if ctx.needs_input_grad[0]:
+            gtable = torch.zeros(ctx.rows, grad.shape[1], dtype=grad.dtype, device=grad.device)
+            gtable.index_add_(0, idx.reshape(-1), (w[:, :, None] * grad[:, None, :]).reshape(-1, grad.shape[1]))
+        if ctx.needs_input_grad[2]:  # positions need d/dw (adjoint tests, gradient losses)
+            gw = (table.detach()[idx] * grad[:, None, :]).sum(2)
+        return gtable, None, gw
 
 
 class _SnakeFn(torch.autograd.Function):
@@ -105,11 +128,11 @@ class FVSRN(nn.Module):
         idx, w = trilinear_corners(u, self.cfg.latent_res)
         table = self.latent.reshape(-1, self.cfg.latent_features)
         texels = self.latent.shape[1]
-        if key is None:
-            return nn.functional.embedding_bag(idx, table, per_sample_weights=w, mode="sum")
-        idx = torch.cat([idx + key[:, None] * texels, idx + (key[:, None] + 1).clamp(max=self.latent.shape[0] - 1) * texels], 1)
-        w = torch.cat([w * (1 - wkey[:, None]), w * wkey[:, None]], 1)
-        return nn.functional.embedding_bag(idx, table, per_sample_weights=w, mode="sum")
+        if key is not None:
+            nxt = (key[:, None] + 1).clamp(max=self.latent.shape[0] - 1)
+            idx = torch.cat([idx + key[:, None] * texels, idx + nxt * texels], 1)
+            w = torch.cat([w * (1 - wkey[:, None]), w * wkey[:, None]], 1)
+        return _LatentInterp.apply(table, idx, w)
 
     def forward(self, u: torch.Tensor, t: torch.Tensor | None = None,
                 key: torch.Tensor | None = None, wkey: torch.Tensor | None = None) -> torch.Tensor:

@@ -2,8 +2,8 @@
 
 Each epoch draws fresh positions (uniform, density-weighted or adaptive) with the trilinearly
 interpolated reference as target, and steps Adam with a cosine-decayed learning rate. The
-schedule follows the larger of epoch progress and time progress, so a time-limited run still
-anneals. The best epoch's weights are kept, so stopping early (time limit or cancel) never loses
+schedule follows the larger of epoch progress and time progress (updated every step), so a
+time-limited run still anneals and ends on time. The best epoch's weights are kept, so stopping early (time limit or cancel) never loses
 a better model.
 """
 from __future__ import annotations
@@ -37,7 +37,7 @@ class TrainSettings:
     final_lr_fraction: float = 0.02
     loss: str = "l1"
     batch_size: int = 16384
-    samples_per_epoch: int | None = None  # default: the voxel count, clamped to [2^18, 2^22]
+    samples_per_epoch: int | None = None  # default: the voxel count, clamped to [2^18, 2^20]
     sampling: str = "uniform"
     resample_every: int = 10  # epochs between adaptive error-grid updates
     seed: int = 0
@@ -120,7 +120,8 @@ def train(
     z, y, x = vol.shape
     model = FVSRN(cfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=s.lr)
-    per_epoch = s.samples_per_epoch or int(np.clip(x * y * z, 2**18, 2**22))
+    # Epochs are kept short so progress, the best-model check and cancelling stay responsive.
+    per_epoch = s.samples_per_epoch or int(np.clip(x * y * z, 2**18, 2**20))
     batch = min(s.batch_size, per_epoch)
     steps = max(1, per_epoch // batch)
     cells = coarse_cells((x, y, z))
@@ -132,43 +133,48 @@ def train(
     history: list[float] = []
     t0 = time.perf_counter()
     stopped, epoch, samples = "epochs", 0, 0
+
+    def fraction_done(epoch_progress: float) -> float:
+        by_time = (time.perf_counter() - t0) / s.time_limit if s.time_limit else 0.0
+        return min(1.0, max(epoch_progress / s.epochs, by_time))
+
     for epoch in range(1, s.epochs + 1):
-        if s.sampling == "adaptive" and (epoch - 1) % s.resample_every == 0 and epoch > 1:
+        if s.sampling == "adaptive" and epoch > 1 and (epoch - 1) % s.resample_every == 0:
             sampler.set_weights(_error_grid(model, vol_dev, cells, gen, device))
-        elapsed = time.perf_counter() - t0
-        fraction = max((epoch - 1) / s.epochs, elapsed / s.time_limit if s.time_limit else 0.0)
-        for g in opt.param_groups:
-            g["lr"] = _lr_at(s, fraction)
-        total, total_mse = 0.0, 0.0
+        total, total_mse, done = 0.0, 0.0, 0
         model.train()
-        for _ in range(steps):
+        for step in range(steps):
+            lr = _lr_at(s, fraction_done(epoch - 1 + step / steps))
+            for g in opt.param_groups:
+                g["lr"] = lr
             u = sampler.draw(batch).to(device)
             target = reference_at(vol_dev, u)
-            pred = model(u)
-            diff = pred - target
+            diff = model(u) - target
             loss = diff.abs().mean() if s.loss == "l1" else (diff * diff).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             total += float(loss.detach())
             total_mse += float((diff.detach() ** 2).mean())
-        samples += steps * batch
-        ep_loss, ep_mse = total / steps, total_mse / steps
+            done += 1
+            if s.time_limit is not None and time.perf_counter() - t0 >= s.time_limit:
+                stopped = "time limit"
+                break
+            if should_stop is not None and should_stop():
+                stopped = "cancelled"
+                break
+        samples += done * batch
+        ep_loss, ep_mse = total / done, total_mse / done
         history.append(ep_loss)
         if ep_loss < best_loss:
             best_loss, best_mse = ep_loss, ep_mse
             best_state = copy.deepcopy(model.state_dict())
         elapsed = time.perf_counter() - t0
-        frac_done = max(epoch / s.epochs, elapsed / s.time_limit if s.time_limit else 0.0)
+        frac = fraction_done(epoch)
         if progress is not None:
-            eta = elapsed / max(frac_done, 1e-9) * (1 - min(frac_done, 1.0))
-            progress(Progress(epoch, s.epochs, ep_loss, _psnr(ep_mse), elapsed, eta, min(frac_done, 1.0)))
-        if should_stop is not None and should_stop():
-            stopped = "cancelled"
-            break
-        if s.time_limit is not None and elapsed + elapsed / epoch > s.time_limit * 1.0 and epoch < s.epochs:
-            # The next epoch would end past the limit: stop now rather than overrun.
-            stopped = "time limit"
+            eta = elapsed / max(frac, 1e-9) * (1 - frac)
+            progress(Progress(epoch, s.epochs, ep_loss, _psnr(ep_mse), elapsed, eta, frac))
+        if stopped != "epochs":
             break
     if best_state is not None:
         model.load_state_dict(best_state)
