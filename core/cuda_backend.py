@@ -258,7 +258,7 @@ def _sources() -> dict[str, bytes]:
 
 
 def _options(v: KernelVariant, arch: str) -> list[str]:
-    opts = [f"-arch={arch}", "-std=c++17", "--ptxas-options=-v", "-maxrregcount=255", f"-I{CUDA_DIR}"]
+    opts = [f"-arch={arch}", "-std=c++17", "--ptxas-options=-v", f"-I{CUDA_DIR}"]
     return opts + [f"-D{k}={val}" for k, val in v.defines().items()]
 
 

@@ -4,7 +4,8 @@ that the kernels build without spills and use the tensor cores.
 """
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
+import os
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 from .cuda_backend import SMEM_BUDGET, CompiledKernel, CudaCompileError, KernelVariant, check_variants, compile_variant
@@ -51,15 +52,20 @@ def _one(v: KernelVariant, arch: str, use_cache: bool) -> CheckResult:
         return CheckResult(v, arch, None, str(e))
 
 
-def run_check(archs: list[str], variants: list[KernelVariant] | None = None, use_cache: bool = True,
-              threads: int = 0) -> list[CheckResult]:
-    """Compile variants x archs (NVRTC releases the GIL, so threads compile in parallel)."""
-    import os
+def _job(args: tuple[KernelVariant, str, bool]) -> CheckResult:
+    return _one(*args)
 
+
+def run_check(archs: list[str], variants: list[KernelVariant] | None = None, use_cache: bool = True,
+              workers: int = 0) -> list[CheckResult]:
+    """Compile variants x archs, one process per core (the NVRTC bindings hold the GIL)."""
     variants = check_variants() if variants is None else variants
-    jobs = [(v, a) for a in archs for v in variants]
-    with ThreadPoolExecutor(max_workers=threads or os.cpu_count() or 1) as pool:
-        return list(pool.map(lambda j: _one(j[0], j[1], use_cache), jobs))
+    jobs = [(v, a, use_cache) for a in archs for v in variants]
+    workers = min(workers or os.cpu_count() or 1, len(jobs))
+    if workers <= 1:
+        return [_job(j) for j in jobs]
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(_job, jobs))
 
 
 def format_table(results: list[CheckResult]) -> str:
