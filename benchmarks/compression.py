@@ -39,15 +39,8 @@ def find_volume(data_dir: Path, name: str) -> Path:
 
 
 def load_volume(path: Path):
-    """A neuvol Volume; read_volume when the codec's reader is there, else the raw name's layout."""
-    try:
-        from neuvol.core.volume_io import read_volume
-    except ImportError:
-        from neuvol.core.volume import Volume
+    from neuvol.core.volume_io import read_volume
 
-        dims, dtype = path.stem.rsplit("_", 2)[1:]
-        x, y, z = (int(v) for v in dims.split("x"))
-        return Volume(data=np.fromfile(path, dtype=np.dtype(dtype)).reshape(z, y, x), source=str(path))
     return read_volume(str(path))
 
 

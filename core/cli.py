@@ -250,8 +250,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if getattr(args, "command", None) == "compress" and args.epochs is None:
-        args.epochs = 1_000_000 if args.time_limit else 200
     try:
         return int(args.func(args) or 0)
     except NeuvolError as e:

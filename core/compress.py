@@ -29,13 +29,14 @@ class CompressSettings:
     """A size target (ratio or max_bytes; ratio wins if both) plus the network and training setup.
 
     network: the base network; its latent_res is replaced by the budget's choice when a size
-    target is given. Training fields are passed through to trainer.TrainSettings.
+    target is given. epochs: None trains 200 epochs, or until time_limit when one is given.
+    Training fields are passed through to trainer.TrainSettings.
     """
 
     ratio: float | None = None
     max_bytes: int | None = None
     network: NetworkConfig = field(default_factory=NetworkConfig)
-    epochs: int = 200
+    epochs: int | None = None
     time_limit: float | None = None
     lr: float = 0.01
     loss: str = "l1"
@@ -130,7 +131,8 @@ def compress(volume: Volume, settings: CompressSettings,
     brick = choose_brick(volume.dims, limit)
     if limit is not None:
         cfg = fit_latent_res(cfg, volume.dims, limit, brick, source=volume.source)
-    ts = TrainSettings(epochs=settings.epochs, time_limit=settings.time_limit, lr=settings.lr,
+    epochs = settings.epochs or (10**9 if settings.time_limit else 200)
+    ts = TrainSettings(epochs=epochs, time_limit=settings.time_limit, lr=settings.lr,
                        loss=settings.loss, batch_size=settings.batch_size, sampling=settings.sampling,
                        seed=settings.seed, device=settings.device, threads=settings.threads)
     t0 = time.perf_counter()

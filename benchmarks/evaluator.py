@@ -1,0 +1,87 @@
+"""CPU point-sampling throughput: the compiled evaluator vs a plain PyTorch forward of the same
+weights, measured side by side in one run (the ratio is what to read; the machine is noisy).
+
+    python benchmarks/evaluator.py [--asset X.nvol] [--samples 4000000] [--repeats 3]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numba
+import numpy as np
+import torch
+
+from neuvol.core.asset import Asset, LatentGrid, load_asset
+from neuvol.core.config import NetworkConfig
+from neuvol.core.evaluator import Evaluator
+from neuvol.core.model import FVSRN
+
+
+def random_asset(cfg: NetworkConfig) -> Asset:
+    rng = np.random.default_rng(0)
+    weights = [(rng.standard_normal((o, i)) / np.sqrt(i)).astype(np.float16) for o, i in cfg.layer_shapes()]
+    biases = [(rng.standard_normal(o) * 0.1).astype(np.float16) for o, _ in cfg.layer_shapes()]
+    rx, ry, rz = cfg.latent_res
+    grid = LatentGrid.quantise(rng.standard_normal((cfg.latent_features, rz, ry, rx)))
+    return Asset(cfg, weights, biases, [grid], [0.0], (0.0, 1.0), (256, 256, 256))
+
+
+def torch_model(asset: Asset) -> FVSRN:
+    cfg = asset.config
+    m = FVSRN(cfg)
+    with torch.no_grad():
+        for layer, w, b in zip(m.layers, asset.weights, asset.biases):
+            layer.weight.copy_(torch.from_numpy(w.astype(np.float32)))
+            layer.bias.copy_(torch.from_numpy(b.astype(np.float32)))
+        f = cfg.latent_features
+        m.latent.copy_(torch.from_numpy(asset.grids[0].dequantised().reshape(f, -1).T[None].copy()))
+    return m.eval()
+
+
+def best_rate(fn, n: int, repeats: int) -> float:
+    fn()
+    best = 0.0
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        best = max(best, n / (time.perf_counter() - t))
+    return best
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--asset")
+    ap.add_argument("--samples", type=int, default=4_000_000)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    asset = load_asset(args.asset) if args.asset else random_asset(NetworkConfig())
+    u = np.random.default_rng(1).random((args.samples, 3), dtype=np.float32)
+    ev = Evaluator(asset)
+    tm = torch_model(asset)
+    ut = torch.from_numpy(u)
+    cores = len(os.sched_getaffinity(0))
+    rows = []
+    for threads in sorted({1, cores}):
+        numba.set_num_threads(threads)
+        torch.set_num_threads(threads)
+        ours = best_rate(lambda: ev.sample(u), len(u), args.repeats)
+
+        def torch_forward():
+            with torch.no_grad():
+                for i in range(0, len(ut), 1 << 18):
+                    tm(ut[i:i + (1 << 18)]).clamp_(0, 1)
+        ref = best_rate(torch_forward, len(u), args.repeats)
+        rows.append((threads, ours, ref))
+    cfg = asset.config
+    print(f"network {cfg.hidden_layers}x{cfg.channels} {cfg.activation}, latent {cfg.latent_res}x{cfg.latent_features}, "
+          f"{args.samples} samples, best of {args.repeats}")
+    print("| threads | neuvol evaluator (M samples/s) | PyTorch fp32 forward (M samples/s) | speed-up |")
+    print("|---:|---:|---:|---:|")
+    for threads, ours, ref in rows:
+        print(f"| {threads} | {ours / 1e6:.2f} | {ref / 1e6:.2f} | {ours / ref:.1f}x |")
+
+
+if __name__ == "__main__":
+    main()
