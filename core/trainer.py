@@ -1,7 +1,9 @@
-"""World-space training of an fV-SRN network on one volume (paper sec. 5).
+"""World-space training of an fV-SRN network on one volume (paper sec. 5) or on the frames of a
+sequence (paper sec. 8).
 
 Each epoch draws fresh positions (uniform, density-weighted or adaptive) with the trilinearly
-interpolated reference as target, and steps Adam with a cosine-decayed learning rate. The
+interpolated reference as target; for a sequence every sample also draws one of the training
+frames, whose latent grid is the time-interpolation of its two keyframes' grids, and steps Adam with a cosine-decayed learning rate. The
 schedule follows the larger of epoch progress and time progress (updated every step), so a
 time-limited run still anneals and ends on time. The best epoch's weights are kept, so stopping early (time limit or cancel) never loses
 a better model.
@@ -68,6 +70,7 @@ class Progress:
     elapsed_s: float
     eta_s: float
     fraction: float
+    frames: int = 1  # training frames (1 for a single volume); PSNR is pooled over them
 
 
 @dataclass
@@ -90,11 +93,42 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def reference_at(volume: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """Trilinear interpolation of a (Z, Y, X) volume at u with the voxel-centre convention."""
-    z, y, x = volume.shape
+def reference_at(volume: torch.Tensor, u: torch.Tensor, frame: torch.Tensor | None = None) -> torch.Tensor:
+    """Trilinear interpolation of a (Z, Y, X) volume at u with the voxel-centre convention; of
+    frame `frame[n]` of a (T, Z, Y, X) stack for sample n when frames are given."""
+    z, y, x = volume.shape[-3:]
     idx, w = trilinear_corners(u, (x, y, z))
+    if frame is not None:
+        idx = idx + (frame * (x * y * z))[:, None]
     return (volume.reshape(-1)[idx] * w).sum(1)
+
+
+@dataclass(frozen=True)
+class FrameTimes:
+    """Where the frames of a training stack sit in time, for sequence training.
+
+    times: time of each frame of the (T, Z, Y, X) stack, in source frame numbers.
+    keyframes: increasing times of the latent grids (the asset's `keyframes`); every frame time
+        must lie within [keyframes[0], keyframes[-1]].
+    """
+
+    times: tuple[float, ...]
+    keyframes: tuple[float, ...]
+
+    def keys(self, time_encoding: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per frame: (keyframe a, weight of keyframe a + 1, time input), as the evaluator
+        computes them at decode time (core/evaluator.py), so training and decoding agree."""
+        k = np.asarray(self.keyframes, dtype=np.float64)
+        t = np.asarray(self.times, dtype=np.float64)
+        if len(k) == 1:
+            zeros = torch.zeros(len(t))
+            return torch.zeros(len(t), dtype=torch.long), zeros, zeros
+        b = np.clip(np.searchsorted(k, t, side="right"), 1, len(k) - 1)
+        a = b - 1
+        w = (t - k[a]) / (k[b] - k[a])
+        tn = (t - k[0]) / (k[-1] - k[0]) if time_encoding == "direct" else np.zeros_like(t)
+        return (torch.from_numpy(a.astype(np.int64)), torch.from_numpy(w.astype(np.float32)),
+                torch.from_numpy(tn.astype(np.float32)))
 
 
 def _lr_at(s: TrainSettings, fraction: float) -> float:
@@ -108,26 +142,32 @@ def train(
     settings: TrainSettings,
     progress: Callable[[Progress], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    times: FrameTimes | None = None,
 ) -> TrainResult:
-    """Fit a network to a normalised (Z, Y, X) float32 volume in [0, 1]."""
+    """Fit a network to a normalised (Z, Y, X) float32 volume in [0, 1], or, with `times`, to a
+    (T, Z, Y, X) stack of frames with one latent grid per keyframe."""
     s = settings
     torch.manual_seed(s.seed)
     torch.set_num_threads(s.threads or len(os.sched_getaffinity(0)))
     device = resolve_device(s.device)
     gen = torch.Generator().manual_seed(s.seed)
     vol = torch.from_numpy(np.ascontiguousarray(normalised, dtype=np.float32))
+    if (vol.dim() == 4) != (times is not None) or (times is not None and len(times.times) != vol.shape[0]):
+        raise ValueError("a (T, Z, Y, X) stack needs FrameTimes with T times; a (Z, Y, X) volume none")
     vol_dev = vol.to(device)
-    z, y, x = vol.shape
-    model = FVSRN(cfg).to(device)
+    z, y, x = vol.shape[-3:]
+    frames = vol.shape[0] if times is not None else 1
+    model = FVSRN(cfg, len(times.keyframes) if times is not None else 1).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=s.lr)
     # Epochs are kept short so progress, the best-model check and cancelling stay responsive.
-    per_epoch = s.samples_per_epoch or int(np.clip(x * y * z, 2**18, 2**20))
+    per_epoch = s.samples_per_epoch or int(np.clip(x * y * z * frames, 2**18, 2**20))
     batch = min(s.batch_size, per_epoch)
     steps = max(1, per_epoch // batch)
     cells = coarse_cells((x, y, z))
     sampler = CellSampler(cells, gen)
     if s.sampling == "density":
-        sampler.set_weights(density_weights(vol, cells))
+        sampler.set_weights(density_weights(vol.mean(0) if times is not None else vol, cells))
+    draw = _Draws(sampler, gen, device, times, cfg.time_encoding, frames)
 
     best_state, best_loss, best_mse = None, math.inf, math.inf
     history: list[float] = []
@@ -140,16 +180,21 @@ def train(
 
     for epoch in range(1, s.epochs + 1):
         if s.sampling == "adaptive" and epoch > 1 and (epoch - 1) % s.resample_every == 0:
-            sampler.set_weights(_error_grid(model, vol_dev, cells, gen, device))
+            sampler.set_weights(_error_grid(model, vol_dev, cells, gen, device, draw))
         total, total_mse, done = 0.0, 0.0, 0
         model.train()
         for step in range(steps):
+            if should_stop is not None and should_stop():
+                stopped = "cancelled"
+                break
+            if s.time_limit is not None and time.perf_counter() - t0 >= s.time_limit:
+                stopped = "time limit"
+                break
             lr = _lr_at(s, fraction_done(epoch - 1 + step / steps))
             for g in opt.param_groups:
                 g["lr"] = lr
-            u = sampler.draw(batch).to(device)
-            target = reference_at(vol_dev, u)
-            diff = model(u) - target
+            u, frame = draw.positions(batch)
+            diff = draw.predict(model, u, frame) - reference_at(vol_dev, u, frame)
             loss = diff.abs().mean() if s.loss == "l1" else (diff * diff).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -157,12 +202,9 @@ def train(
             total += float(loss.detach())
             total_mse += float((diff.detach() ** 2).mean())
             done += 1
-            if s.time_limit is not None and time.perf_counter() - t0 >= s.time_limit:
-                stopped = "time limit"
-                break
-            if should_stop is not None and should_stop():
-                stopped = "cancelled"
-                break
+        if done == 0:  # stopped before this epoch trained anything
+            epoch -= 1
+            break
         samples += done * batch
         ep_loss, ep_mse = total / done, total_mse / done
         history.append(ep_loss)
@@ -173,7 +215,7 @@ def train(
         frac = fraction_done(epoch)
         if progress is not None:
             eta = elapsed / max(frac, 1e-9) * (1 - frac)
-            progress(Progress(epoch, s.epochs, ep_loss, _psnr(ep_mse), elapsed, eta, frac))
+            progress(Progress(epoch, s.epochs, ep_loss, _psnr(ep_mse), elapsed, eta, frac, frames))
         if stopped != "epochs":
             break
     if best_state is not None:
@@ -188,9 +230,39 @@ def _psnr(mse: float) -> float:
     return float(-10.0 * math.log10(max(mse, 1e-20)))
 
 
+class _Draws:
+    """Training samples: positions from the sampler and, for a sequence, a uniformly drawn
+    training frame per sample with its keyframe pair and time input. A single volume draws no
+    frames, so its random stream (and result for a seed) is what it always was."""
+
+    def __init__(self, sampler: CellSampler, gen: torch.Generator, device, times: FrameTimes | None,
+                 time_encoding: str, frames: int):
+        self.sampler, self.gen, self.device, self.frames = sampler, gen, device, frames
+        self.keys = None
+        if times is not None:
+            self.keys = tuple(k.to(device) for k in times.keys(time_encoding))
+            self.direct = time_encoding == "direct"
+
+    def frames_for(self, n: int) -> torch.Tensor | None:
+        if self.keys is None:
+            return None
+        return torch.randint(self.frames, (n,), generator=self.gen).to(self.device)
+
+    def positions(self, n: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        u = self.sampler.draw(n).to(self.device)
+        return u, self.frames_for(n)
+
+    def predict(self, model: FVSRN, u: torch.Tensor, frame: torch.Tensor | None) -> torch.Tensor:
+        if frame is None:
+            return model(u)
+        key, wkey, tn = (k[frame] for k in self.keys)
+        return model(u, tn if self.direct else None, key, wkey)
+
+
 @torch.no_grad()
-def _error_grid(model: FVSRN, vol: torch.Tensor, cells, gen, device) -> torch.Tensor:
-    """Mean |error| per coarse cell from 8 random positions per cell (paper sec. 5.4)."""
+def _error_grid(model: FVSRN, vol: torch.Tensor, cells, gen, device, draw: _Draws) -> torch.Tensor:
+    """Mean |error| per coarse cell from 8 random positions per cell (paper sec. 5.4); for a
+    sequence each position in a random training frame."""
     cz, cy, cx = cells
     n = cz * cy * cx
     idx = torch.arange(n).repeat_interleave(8)
@@ -200,5 +272,6 @@ def _error_grid(model: FVSRN, vol: torch.Tensor, cells, gen, device) -> torch.Te
     err = torch.empty(u.shape[0], device=device)
     for i in range(0, u.shape[0], 1 << 18):
         uu = u[i:i + (1 << 18)]
-        err[i:i + (1 << 18)] = (model(uu) - reference_at(vol, uu)).abs()
+        ff = draw.frames_for(uu.shape[0])
+        err[i:i + (1 << 18)] = (draw.predict(model, uu, ff) - reference_at(vol, uu, ff)).abs()
     return err.cpu().reshape(n, 8).mean(1).reshape(cz, cy, cx)

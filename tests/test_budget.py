@@ -1,0 +1,53 @@
+"""The size target is met by the whole file, for any shape and ratio the budget accepts."""
+import numpy as np
+import pytest
+
+from neuvol.core.budget import BRICK_SHARE, choose_brick, fit_latent_res
+from neuvol.core.bricks import brick_grid_bytes
+from neuvol.core.compress import build_asset
+from neuvol.core.config import NetworkConfig
+from neuvol.core.errors import NeuvolError
+from neuvol.core.model import FVSRN
+from neuvol.core.volume import Volume
+
+
+@pytest.mark.parametrize("dims", [(256, 256, 128), (64, 96, 64), (302, 302, 302), (193, 229, 193), (66, 66, 66)])
+@pytest.mark.parametrize("ratio", [10, 30, 100, 300])
+def test_grid_fills_but_never_exceeds_the_budget(dims, ratio):
+    src = int(np.prod(dims))
+    limit = src // ratio
+    brick = choose_brick(dims, limit)
+    try:
+        cfg = fit_latent_res(NetworkConfig(), dims, limit, brick)
+    except NeuvolError as e:
+        assert "too small" in str(e)
+        return
+    rx, ry, rz = cfg.latent_res
+    grid = 16 * rx * ry * rz
+    fixed = 2 * cfg.parameter_count() + 16 * 8 + brick_grid_bytes(dims, brick)
+    assert fixed + grid + 1024 <= limit
+    # filled: one more texel step on any axis would not fit
+    assert fixed + 16 * (rx + 1) * (ry + 1) * (rz + 1) + 1024 > limit
+    assert brick_grid_bytes(dims, brick) <= BRICK_SHARE * limit or brick == 64
+    # the grid keeps the volume's aspect within a texel
+    scale = np.array(cfg.latent_res) / np.array(dims)
+    assert scale.max() - scale.min() <= 1.0 / min(cfg.latent_res) + 1e-9 or min(cfg.latent_res) == 2
+
+
+def test_real_asset_file_fits(tmp_path):
+    dims = (64, 96, 64)
+    limit = int(np.prod(dims) * 4 / 50)  # float32 source at 1:50
+    brick = choose_brick(dims, limit)
+    cfg = fit_latent_res(NetworkConfig(), dims, limit, brick)
+    vol = Volume(np.zeros(dims[::-1], np.float32), source="/some/long/path/smoke_0001_64x96x64.vdb")
+    asset = build_asset(FVSRN(cfg), cfg, vol, (0.0, 3.0), {"source": {"name": "smoke_0001_64x96x64.vdb", "sha256": "f" * 64},
+                                                            "training": {"epochs": 123456, "seconds": 299.99},
+                                                            "quality": {"psnr_db": 41.123, "max_abs_error": 0.1234567, "ratio": 200.1}})
+    from neuvol.core.bricks import compute_brick_grid
+    asset.bricks = compute_brick_grid(np.zeros(dims[::-1], np.float32), brick)
+    assert len(asset.to_bytes()) <= limit
+
+
+def test_impossible_budget_says_what_would_fit():
+    with pytest.raises(NeuvolError, match=r"fuel.raw: budget of 1000 bytes is too small: the smallest asset .* is \d+ bytes"):
+        fit_latent_res(NetworkConfig(), (64, 33, 32), 1000, 8, source="fuel.raw")
