@@ -241,9 +241,10 @@ def build_parser() -> argparse.ArgumentParser:
     _volume_args(e)
     e.set_defaults(func=cmd_evaluate)
 
-    from . import cli_render
+    from . import cli_cuda, cli_render
 
     cli_render.add_commands(sub)
+    cli_cuda.add_commands(sub)
     return p
 
 
