@@ -1,6 +1,9 @@
 """The `neuvol` command line: compress, decode, info, evaluate (+ render, compare-render,
 cuda-check from their own modules).
 
+An input containing a frame slot (`smoke_####.vdb`, `smoke_%04d.vdb`) or naming a directory is a
+sequence; times (`--time`, `--frames`) are the source's own frame numbers.
+
 User mistakes (NeuvolError) print one line `neuvol: error: ...` and exit 2 without a traceback;
 nothing is written unless the whole command succeeded.
 """
@@ -34,6 +37,36 @@ def _read(path: str, args) -> "Volume":  # noqa: F821
                        byteorder=args.byteorder, grid=args.grid)
 
 
+def _sequence_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--frames", metavar="A-B[:STEP]",
+                   help="source frames of a sequence pattern, e.g. 0-59, 0-59:2 or 3,5,7-9 (default: all files)")
+
+
+def _is_sequence(path: str, args) -> bool:
+    from .sequence_io import is_sequence
+
+    return is_sequence(path) or args.frames is not None
+
+
+def _read_sequence(path: str, args, box=None):
+    from .sequence_io import is_sequence, parse_frames, read_sequence
+
+    if not is_sequence(path):
+        raise NeuvolError(f"{path}: --frames needs a frame pattern (name_####.vdb or name_%04d.vdb) or a directory")
+    frames = parse_frames(args.frames) if args.frames is not None else None
+    return read_sequence(path, frames=frames, box=box, shape=tuple(args.shape) if args.shape else None,
+                         dtype=args.dtype, byteorder=args.byteorder, grid=args.grid)
+
+
+def _check_time(asset, time: float, what: str = "--time", where: str = "") -> None:
+    """Times outside the keyframes would silently clamp to the first or last frame: refuse them."""
+    keys = asset.keyframes
+    if len(keys) == 1:
+        raise NeuvolError(f"{what} applies to sequence assets; this asset holds a single volume")
+    if not keys[0] <= time <= keys[-1]:
+        raise NeuvolError(f"{where}{what} {time:g} lies outside the asset's frames {keys[0]:g}-{keys[-1]:g}")
+
+
 def _print(args, record: dict, text: str) -> None:
     print(json.dumps(record, indent=2) if args.json else text)
 
@@ -50,13 +83,23 @@ def cmd_compress(args) -> int:
         raise NeuvolError(f"{out}: the output must end in .nvol")
     if not out.parent.exists():
         raise NeuvolError(f"{out}: directory {out.parent} does not exist")
-    volume = _read(args.input, args)
+    sequence = _is_sequence(args.input, args)
+    if not sequence:
+        given = [o for o, v in (("--keyframe-every", args.keyframe_every), ("--train-every", args.train_every),
+                                ("--time-encoding", args.time_encoding)) if v is not None]
+        if given:
+            raise NeuvolError(f"{args.input}: {given[0]} applies to sequences (a name_####.vdb pattern or a directory)")
+        volume = _read(args.input, args)
+    else:
+        volume = _read_sequence(args.input, args)
     network = NetworkConfig(channels=args.channels, hidden_layers=args.layers,
-                            latent_features=args.latent_features, activation=args.activation)
+                            latent_features=args.latent_features, activation=args.activation,
+                            time_encoding=(args.time_encoding or "latent") if sequence else "none")
     settings = CompressSettings(ratio=args.ratio, max_bytes=args.max_bytes, network=network,
                                 epochs=args.epochs, time_limit=args.time_limit, lr=args.lr, loss=args.loss,
                                 sampling=args.sampling, seed=args.seed, device=args.device,
-                                threads=args.threads)
+                                threads=args.threads, keyframe_every=args.keyframe_every or 10,
+                                train_every=args.train_every or 1)
     reporter = {"bar": ProgressBar(), "jsonl": JsonLines(), "none": None}[args.progress]
     if args.progress == "bar" and (args.json or not sys.stderr.isatty()):
         reporter = None
@@ -69,7 +112,17 @@ def cmd_compress(args) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        result = compress(volume, settings, progress=reporter, should_stop=lambda: stop["requested"])
+        if sequence:
+            from .compress import compress_sequence
+
+            if args.progress == "bar" and not args.json:
+                f = volume.frames
+                print(f"{volume.source}: {len(f)} frames ({f[0]}-{f[-1]}) in a "
+                      f"{'x'.join(map(str, volume.dims))} box, {volume.nbytes} voxel bytes; a keyframe every "
+                      f"{settings.keyframe_every}, training on every {settings.train_every}", file=sys.stderr)
+            result = compress_sequence(volume, settings, progress=reporter, should_stop=lambda: stop["requested"])
+        else:
+            result = compress(volume, settings, progress=reporter, should_stop=lambda: stop["requested"])
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -82,7 +135,9 @@ def cmd_compress(args) -> int:
     elif args.json:
         print(json.dumps(summary, indent=2))
     else:
-        print(f"{out}: {summary['asset_bytes']} bytes, ratio 1:{result.ratio:.1f}, PSNR {result.psnr_db:.2f} dB, "
+        frames = "" if result.frames is None else \
+            f" pooled over {len(result.frames)} frames ({summary['trained_frames']} trained, {len(result.asset.keyframes)} keyframes)"
+        print(f"{out}: {summary['asset_bytes']} bytes, ratio 1:{result.ratio:.1f}, PSNR {result.psnr_db:.2f} dB{frames}, "
               f"{result.epochs} epochs in {result.train_seconds:.0f} s ({result.stopped})")
     return 0
 
@@ -107,6 +162,7 @@ def _asset_summary(path: str, asset) -> dict:
         "value_range": list(asset.value_range),
         "voxel_size": [float(v) for v in np.linalg.norm(asset.index_to_world[:3, :3], axis=0)],
         "keyframes": asset.keyframes,
+        "sequence": h.get("sequence"),
         "network": asset.config.to_dict(),
         "source": src,
         "training": t,
@@ -133,6 +189,39 @@ def cmd_info(args) -> int:
     return 0
 
 
+def _decode_outputs(args, asset, out: Path) -> list[tuple[Path, float | None]]:
+    """(file, time) to write: one volume, one at --time, or one per frame of --frames or of the
+    asset's source frames when the output is a frame pattern."""
+    from .sequence_io import is_sequence, parse_frames, parse_pattern
+
+    pattern = is_sequence(out) and not out.is_dir()
+    if args.time is not None and args.frames is not None:
+        raise NeuvolError("give either --time or --frames, not both")
+    if args.time is not None:
+        _check_time(asset, args.time)
+        if pattern:
+            raise NeuvolError(f"{out}: --time writes one volume; give a file name without a frame slot")
+        return [(out, args.time)]
+    if args.frames is None and not pattern:
+        if len(asset.keyframes) > 1:
+            raise NeuvolError(f"{args.asset}: a sequence asset needs --time T, or an output pattern like "
+                              f"out_####.vdb (optionally with --frames A-B)")
+        return [(out, None)]
+    if not pattern:
+        raise NeuvolError(f"{out}: --frames needs an output pattern like out_####.vdb")
+    if args.frames is not None:
+        frames = parse_frames(args.frames)
+    else:
+        if len(asset.keyframes) == 1:
+            raise NeuvolError(f"{out}: a frame pattern needs a sequence asset; this asset holds a single volume")
+        seq = asset.header.get("sequence") or {}
+        frames = seq.get("frames") or list(range(int(asset.keyframes[0]), int(asset.keyframes[-1]) + 1))
+    for n in frames:
+        _check_time(asset, float(n), "--frames" if len(asset.keyframes) == 1 else "frame")
+    p = parse_pattern(out)
+    return [(p.path(n), float(n)) for n in frames]
+
+
 def cmd_decode(args) -> int:
     from .asset import load_asset
     from .evaluator import decode
@@ -142,20 +231,31 @@ def cmd_decode(args) -> int:
     asset = load_asset(args.asset)
     dims = tuple(args.resolution) if args.resolution else tuple(asset.dims)
     out = Path(args.output)
-    data = decode(asset, dims)
+    outputs = _decode_outputs(args, asset, out)
+    for path, _ in outputs:
+        if path.suffix.lower() not in (".raw", ".npy", ".vdb"):
+            raise NeuvolError(f"{path}: unknown volume file extension '{path.suffix}' (known: .raw, .npy, .vdb)")
+        if not path.parent.is_dir():
+            raise NeuvolError(f"{path}: directory {path.parent} does not exist")
     dtype = args.dtype or ("float32" if out.suffix.lower() == ".vdb" else asset.header.get("source", {}).get("dtype", "float32"))
-    if np.issubdtype(np.dtype(dtype), np.integer):
-        info = np.iinfo(dtype)
-        data = np.clip(np.rint(data), info.min, info.max)
-    data = data.astype(dtype)
     # A different resolution covers the same box: scale the index axes accordingly.
     m = np.array(asset.normalised_to_world())
     u_from_index = np.eye(4)
     u_from_index[:3, :3] = np.diag(1.0 / np.array(dims, dtype=np.float64))
     u_from_index[:3, 3] = 0.5 / np.array(dims, dtype=np.float64)
-    write_volume(out, Volume(data, m @ u_from_index, args.asset))
-    _print(args, {"output": str(out), "dims": list(dims), "dtype": dtype},
-           f"{out}: {dims[0]}x{dims[1]}x{dims[2]} {dtype}")
+    for path, time in outputs:
+        data = decode(asset, dims, time)
+        if np.issubdtype(np.dtype(dtype), np.integer):
+            info = np.iinfo(dtype)
+            data = np.clip(np.rint(data), info.min, info.max)
+        write_volume(path, Volume(data.astype(dtype), m @ u_from_index, args.asset))
+    record = {"output": str(out), "dims": list(dims), "dtype": dtype}
+    if len(outputs) > 1 or outputs[0][1] is not None:
+        record["files"] = [str(p) for p, _ in outputs]
+        record["times"] = [t for _, t in outputs]
+    what = f"{len(outputs)} frames " if len(outputs) > 1 else ""
+    at = f" at time {outputs[0][1]:g}" if len(outputs) == 1 and outputs[0][1] is not None else ""
+    _print(args, record, f"{out}: {what}{dims[0]}x{dims[1]}x{dims[2]} {dtype}{at}")
     return 0
 
 
@@ -165,12 +265,23 @@ def cmd_evaluate(args) -> int:
     from .metrics import max_abs_error, psnr
 
     asset = load_asset(args.asset)
+    if _is_sequence(args.reference, args):
+        return _evaluate_sequence(args, asset)
+    if args.time is not None:
+        _check_time(asset, args.time)
+    elif len(asset.keyframes) > 1:
+        raise NeuvolError(f"{args.asset}: a sequence asset is evaluated against a frame pattern, or against "
+                          f"one frame with --time T")
     volume = _read(args.reference, args)
+    if args.time is not None:
+        from .sequence_io import place_in_box
+
+        volume = place_in_box(volume, asset.dims, asset.index_to_world)
     if tuple(volume.dims) != tuple(asset.dims):
         raise NeuvolError(f"{args.reference}: dims {volume.dims} differ from the asset's {tuple(asset.dims)}")
     ref = volume.data.astype(np.float32)
     lo, hi = float(ref.min()), float(ref.max())
-    decoded = decode(asset)
+    decoded = decode(asset, time=args.time)
     size = Path(args.asset).stat().st_size
     s = _asset_summary(args.asset, asset)
     record = {
@@ -185,6 +296,51 @@ def cmd_evaluate(args) -> int:
     }
     _print(args, record, f"{args.asset} vs {args.reference}: PSNR {record['psnr_db']:.2f} dB, max abs error "
                          f"{record['max_abs_error']:.4g}, ratio 1:{record['ratio']:.1f}")
+    return 0
+
+
+def _evaluate_sequence(args, asset) -> int:
+    """PSNR per frame and pooled over frames (mean MSE first), over the frames' data range."""
+    from .evaluator import decode
+    from .metrics import max_abs_error, mse, psnr_from_mse
+
+    if args.time is not None:
+        raise NeuvolError("--time evaluates one frame file; against a sequence every frame is evaluated at its own number")
+    seq = _read_sequence(args.reference, args, box=(tuple(asset.dims), asset.index_to_world))
+    for n, path in zip(seq.frames, seq.paths):
+        _check_time(asset, float(n), "frame", f"{path}: ")
+    lo, hi = seq.value_range()
+    rng = hi - lo
+    trained = set((asset.header.get("sequence") or {}).get("trained", []))
+    frames, total, worst = [], 0.0, 0.0
+    for i, n in enumerate(seq.frames):
+        ref = seq.data[i].astype(np.float32)
+        decoded = decode(asset, time=float(n))
+        m = mse(ref, decoded)
+        e = max_abs_error(ref, decoded)
+        total += m
+        worst = max(worst, e)
+        frames.append({"frame": n, "psnr_db": round(psnr_from_mse(m, rng), 3), "max_abs_error": e,
+                       "trained": n in trained})
+    size = Path(args.asset).stat().st_size
+    s = _asset_summary(args.asset, asset)
+    record = {
+        "psnr_db": round(psnr_from_mse(total / len(frames), rng), 3),
+        "mean_frame_psnr_db": round(float(np.mean([f["psnr_db"] for f in frames])), 3),
+        "max_abs_error": worst,
+        "ratio": round(seq.nbytes / size, 3),
+        "asset_bytes": size,
+        "original_bytes": seq.nbytes,
+        "train_seconds": s["train_seconds"],
+        "epochs": s["epochs"],
+        "data_range": [lo, hi],
+        "frames": frames,
+    }
+    lines = [f"  frame {f['frame']:5d}: PSNR {f['psnr_db']:6.2f} dB{'' if f['trained'] else '  (not trained)'}"
+             for f in frames]
+    lines.append(f"{args.asset} vs {args.reference}: PSNR {record['psnr_db']:.2f} dB pooled over "
+                 f"{len(frames)} frames, max abs error {worst:.4g}, ratio 1:{record['ratio']:.1f}")
+    _print(args, record, "\n".join(lines))
     return 0
 
 
@@ -218,6 +374,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--progress", choices=("bar", "jsonl", "none"), default="bar",
                    help="bar on a terminal's stderr, or JSON lines on stdout for programs")
     c.add_argument("--json", action="store_true", help="print the summary as JSON")
+    t = c.add_argument_group("sequences (INPUT is name_####.vdb, name_%%04d.vdb or a directory of frames)")
+    _sequence_args(t)
+    t.add_argument("--keyframe-every", type=int, help="a latent grid every K-th frame, and at the last (default 10)")
+    t.add_argument("--train-every", type=int, help="train on every N-th frame and the keyframes (default 1: all)")
+    t.add_argument("--time-encoding", choices=("latent", "direct"),
+                   help="latent: keyframe grids only (default); direct: time also as a network input")
     _volume_args(c)
     c.set_defaults(func=cmd_compress)
 
@@ -231,13 +393,18 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("-o", "--output", required=True)
     d.add_argument("--resolution", type=int, nargs=3, metavar=("X", "Y", "Z"), help="default: the source dims")
     d.add_argument("--dtype", choices=DTYPE_CHOICES, help="default: the source dtype (float32 for .vdb)")
+    d.add_argument("--time", type=float, help="sequence assets: source frame number, fractions in between")
+    d.add_argument("--frames", metavar="A-B[:STEP]",
+                   help="sequence assets: frames to write to an output pattern like out_####.vdb (default: all)")
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_decode)
 
-    e = sub.add_parser("evaluate", help="PSNR and max error of an asset against the original volume")
+    e = sub.add_parser("evaluate", help="PSNR and max error of an asset against the original volume or sequence")
     e.add_argument("asset")
     e.add_argument("reference")
     e.add_argument("--json", action="store_true")
+    e.add_argument("--time", type=float, help="sequence asset against one frame file: its source frame number")
+    _sequence_args(e)
     _volume_args(e)
     e.set_defaults(func=cmd_evaluate)
 

@@ -31,7 +31,15 @@ def load_field(path: str, time: float | None = None):
         from .evaluator import AssetField
 
         asset = load_asset(p)
+        if time is not None:
+            keys = asset.keyframes
+            if len(keys) == 1:
+                raise NeuvolError(f"{path}: --time applies to sequence assets; this asset holds a single volume")
+            if not keys[0] <= time <= keys[-1]:
+                raise NeuvolError(f"{path}: --time {time:g} lies outside the asset's frames {keys[0]:g}-{keys[-1]:g}")
         return AssetField(asset, time), asset.normalised_to_world()
+    if time is not None:
+        raise NeuvolError(f"{path}: --time applies to sequence assets (.nvol), not to a volume file")
     from .volume_io import read_volume
 
     volume = read_volume(p)
@@ -93,7 +101,7 @@ def _add_render_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gradient", choices=GRADIENT_METHODS, default="fd")
     p.add_argument("--no-skip", action="store_true", help="disable empty-space skipping")
     p.add_argument("--threads", type=int, default=0, help="0: one per core")
-    p.add_argument("--time", type=float, default=None, help="normalised time of a sequence asset")
+    p.add_argument("--time", type=float, default=None, help="time of a sequence asset in its source frame numbers (23.5: halfway from frame 23 to 24)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
 

@@ -1,7 +1,8 @@
-"""Volume in, asset out: budget → train → quantise → measure, as one call.
+"""Volume (or sequence) in, asset out: budget → train → quantise → measure, as one call.
 
 The PSNR reported is measured by decoding the quantised asset exactly as it is saved (fp16
-weights, uint8 grids) at every voxel centre with the numpy evaluator, not on the float model.
+weights, uint8 grids) at every voxel centre with the numpy evaluator, not on the float model;
+for a sequence at every source frame, trained or not, pooled over frames (mean MSE first).
 """
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from .asset import Asset, LatentGrid, load_asset_bytes
-from .bricks import compute_brick_grid
+from .bricks import brick_grid_bytes, compute_brick_grid
 from .budget import HEADER_RESERVE, choose_brick, fit_latent_res
 from .config import NetworkConfig
 from .errors import NeuvolError
@@ -45,6 +46,8 @@ class CompressSettings:
     seed: int = 0
     device: str = "auto"
     threads: int | None = None
+    keyframe_every: int = 10  # sequences: a latent grid every K-th frame (and at the last frame)
+    train_every: int = 1  # sequences: train on every N-th frame (and every keyframe)
 
 
 @dataclass
@@ -58,8 +61,14 @@ class CompressResult:
     train_seconds: float
     epochs: int
     stopped: str
+    frames: list[dict] | None = None  # sequences: {frame, psnr_db, trained} per source frame
 
     def summary(self) -> dict:
+        extra = {}
+        if self.frames is not None:
+            extra = {"frames": len(self.frames), "keyframes": self.asset.keyframes,
+                     "trained_frames": sum(f["trained"] for f in self.frames),
+                     "frame_psnr_db": [f["psnr_db"] for f in self.frames]}
         return {
             "psnr_db": round(self.psnr_db, 3),
             "max_abs_error": self.max_abs_error,
@@ -70,6 +79,7 @@ class CompressResult:
             "epochs": self.epochs,
             "stopped": self.stopped,
             "latent_res": list(self.asset.config.latent_res),
+            **extra,
         }
 
 
@@ -108,14 +118,15 @@ def normalise(volume: Volume) -> tuple[np.ndarray, tuple[float, float]]:
 
 
 def build_asset(model, cfg: NetworkConfig, volume: Volume, value_range, header: dict,
-                bricks_from: np.ndarray | None = None) -> Asset:
-    """Quantise a trained torch model into an Asset (fp16 weights, uint8 grid)."""
+                keyframes: list[float] | None = None) -> Asset:
+    """Quantise a trained torch model into an Asset (fp16 weights, one uint8 grid per keyframe,
+    each with its own per-channel range). `volume` gives the box: a Volume or a VolumeSequence."""
     weights = [l.weight.detach().cpu().numpy().astype(np.float16) for l in model.layers]
     biases = [l.bias.detach().cpu().numpy().astype(np.float16) for l in model.layers]
     rx, ry, rz = cfg.latent_res
     lat = model.latent.detach().cpu().numpy()  # (K, texels, F)
     grids = [LatentGrid.quantise(k.T.reshape(cfg.latent_features, rz, ry, rx)) for k in lat]
-    asset = Asset(cfg, weights, biases, grids, [0.0], value_range, volume.dims,
+    asset = Asset(cfg, weights, biases, grids, keyframes or [0.0], value_range, volume.dims,
                   np.asarray(volume.index_to_world, dtype=np.float64), None, header)
     return asset
 
@@ -161,3 +172,102 @@ def compress(volume: Volume, settings: CompressSettings,
     asset = load_asset_bytes(blob)
     return CompressResult(asset, blob, p, err, volume.nbytes / len(blob), volume.nbytes,
                           time.perf_counter() - t0, result.epochs, result.stopped)
+
+
+def keyframe_times(frames: list[int], every: int) -> list[float]:
+    """Every `every`-th frame of the list, and the last one, so no frame needs extrapolation."""
+    if every < 1:
+        raise NeuvolError(f"--keyframe-every must be at least 1, got {every}")
+    keys = list(frames[::every])
+    if keys[-1] != frames[-1]:
+        keys.append(frames[-1])
+    return [float(k) for k in keys]
+
+
+def training_frames(frames: list[int], every: int, keyframes: list[float]) -> list[int]:
+    """Indices (into `frames`) of every `every`-th frame plus the keyframes: a keyframe's grid
+    is only pinned down where its own frame is seen."""
+    if every < 1:
+        raise NeuvolError(f"--train-every must be at least 1, got {every}")
+    keys = {int(k) for k in keyframes}
+    return [i for i, n in enumerate(frames) if i % every == 0 or n in keys]
+
+
+# Header bytes a sequence adds (frame lists, per-frame PSNR), on top of budget.HEADER_RESERVE.
+SEQUENCE_HEADER_RESERVE = 256
+SEQUENCE_HEADER_PER_FRAME = 12
+
+
+def compress_sequence(seq, settings: CompressSettings, progress: Callable | None = None,
+                      should_stop: Callable[[], bool] | None = None) -> CompressResult:
+    """Compress a VolumeSequence (core/sequence_io.py) into one asset with a latent grid per
+    keyframe; the size target covers all source frames' voxel bytes."""
+    from .trainer import FrameTimes, TrainSettings, train
+
+    frames = list(seq.frames)
+    if len(frames) < 2:
+        raise NeuvolError(f"{seq.source}: a sequence needs at least two frames, got {len(frames)}")
+    lo, hi = seq.value_range()
+    if not hi > lo:
+        raise NeuvolError(f"{seq.source}: every voxel of every frame is {lo:g}; nothing to compress")
+    keys = keyframe_times(frames, settings.keyframe_every)
+    trained = training_frames(frames, settings.train_every, keys)
+    cfg = settings.network
+    if cfg.time_encoding == "none":
+        cfg = replace(cfg, time_encoding="latent")
+    limit = target_bytes(settings, seq.nbytes)
+    if limit is not None:
+        reserve = SEQUENCE_HEADER_RESERVE + SEQUENCE_HEADER_PER_FRAME * len(frames)
+        # No brick grid for sequences (renderers skip bricks only for single volumes), so the
+        # budget is computed with the smallest brick grid added back.
+        brick = 64
+        try:
+            cfg = fit_latent_res(cfg, seq.dims, limit - reserve + brick_grid_bytes(seq.dims, brick), brick,
+                                 keyframes=len(keys))
+        except NeuvolError:
+            raise NeuvolError(f"{seq.source}: budget of {limit} bytes is too small for {len(keys)} keyframe grids "
+                              f"and this network; lower --ratio, raise --keyframe-every or use a smaller network") from None
+    scale = np.float32(hi - lo)
+    stack = (seq.data[trained].astype(np.float32) - np.float32(lo)) / scale
+    epochs = settings.epochs or (10**9 if settings.time_limit else 200)
+    ts = TrainSettings(epochs=epochs, time_limit=settings.time_limit, lr=settings.lr,
+                       loss=settings.loss, batch_size=settings.batch_size, sampling=settings.sampling,
+                       seed=settings.seed, device=settings.device, threads=settings.threads)
+    t0 = time.perf_counter()
+    times = FrameTimes(tuple(float(frames[i]) for i in trained), tuple(keys))
+    result = train(stack, cfg, ts, progress=progress, should_stop=should_stop, times=times)
+    del stack
+    header = {
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "source": {"name": Path(seq.source).name, "dtype": seq.data.dtype.name, "bytes": seq.nbytes,
+                   "grid": seq.grid_name, "frames": len(frames), "sha256": seq.sha256()},
+        "sequence": {"frames": frames, "trained": [frames[i] for i in trained],
+                     "keyframe_every": settings.keyframe_every, "train_every": settings.train_every},
+        "training": {"epochs": result.epochs, "seconds": round(result.seconds, 2), "loss": settings.loss,
+                     "lr": settings.lr, "sampling": settings.sampling, "seed": settings.seed,
+                     "stopped": result.stopped, "samples_per_second": round(result.samples_per_second),
+                     "best_loss": result.best_loss},
+    }
+    asset = build_asset(result.model, cfg, seq, (lo, hi), header, keys)
+    per_frame, total, err = [], 0.0, 0.0
+    trained_set = set(trained)
+    for i, n in enumerate(frames):
+        ref = (seq.data[i].astype(np.float32) - np.float32(lo)) / scale
+        decoded = decode_normalised(asset, time=float(n))
+        m = mse(ref, decoded)
+        total += m
+        err = max(err, max_abs_error(ref, decoded))
+        per_frame.append({"frame": n, "psnr_db": round(psnr_from_mse(m * (hi - lo) ** 2, hi - lo), 3),
+                          "trained": i in trained_set})
+    p = psnr_from_mse(total / len(frames) * (hi - lo) ** 2, hi - lo)
+    asset.header["quality"] = {"psnr_db": round(p, 3), "max_abs_error": err * (hi - lo),
+                               "frame_psnr_db": [round(f["psnr_db"], 2) for f in per_frame]}
+    blob = asset.to_bytes()
+    asset.header["quality"]["ratio"] = round(seq.nbytes / len(blob), 3)
+    blob = asset.to_bytes()
+    if limit is not None and len(blob) > limit:
+        raise NeuvolError(f"internal budget error: sequence asset is {len(blob)} bytes, over the {limit} "
+                          f"byte target")
+    asset = load_asset_bytes(blob)
+    return CompressResult(asset, blob, p, err * (hi - lo), seq.nbytes / len(blob), seq.nbytes,
+                          time.perf_counter() - t0, result.epochs, result.stopped, per_frame)
