@@ -1,6 +1,16 @@
-"""Build the neuvol Blender extension zip with Blender's own builder, then validate it.
+"""Build the neuvol Blender extension zips with Blender's own builder, then validate them.
 
-    python tools/build_extension.py --output-dir DIR [--blender PATH]
+    python tools/build_extension.py --output-dir DIR [--platform linux-x64 ...] [--blender PATH]
+    python tools/build_extension.py --output-dir DIR --no-wheels      # development zip
+
+Blender's Python has numpy but not numba, which the CPU evaluator (core/kernels_cpu.py) compiles
+with, so a release zip bundles the pinned numba and llvmlite wheels (BUNDLED) for its platform:
+one zip per platform (`--split-platforms`), each carrying only its own wheels. The wheels are
+downloaded once with `pip download` into the ignored cache `.whl/` at the repo root. The committed
+blender_manifest.toml names no wheels (their file names carry platform tags that only pip knows),
+so the build copies the source into a staging folder and writes the manifest there with the
+`wheels` list. `--no-wheels` builds the single platform-free zip straight from the tree, for a
+Blender whose Python already has numba (the PyPI bpy module in our venv).
 
 Blender's builder is either `blender --command extension build` or the `blender_ext.py` script
 that the PyPI `bpy` wheel ships (the same code, run by any Python). Using it rather than our own
@@ -10,16 +20,31 @@ apply when the extension is published.
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import glob
 import importlib.util
 import os
+import re
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+WHEEL_CACHE = ROOT / ".whl"
+PYTHON_VERSION = "3.11"  # Blender 4.2 LTS to 5.0
+BUNDLED = ("numba==0.68.1", "llvmlite==0.50.0")
+
+# Blender platform -> (pip --platform, (prefix, suffix) a wheel's platform tag must have).
+# numba 0.68 has no macOS x64 wheel, and its arm64 wheel needs macOS 12.
+PLATFORMS = {
+    "linux-x64": ("manylinux_2_28_x86_64", ("manylinux", "_x86_64")),
+    "windows-x64": ("win_amd64", ("win_amd64", "")),
+    "macos-arm64": ("macosx_12_0_arm64", ("macosx_", "_arm64")),
+}
 
 
 def find_builder(blender: str | None = None) -> list[str]:
@@ -40,32 +65,119 @@ def find_builder(blender: str | None = None) -> list[str]:
                      "pass --blender PATH or install bpy")
 
 
-def build(output_dir: str | os.PathLike, blender: str | None = None) -> list[Path]:
-    """Build the zip(s) into output_dir, validate each, and return their paths."""
+def _wheel_fits(filename: str, requirement: str, platform: str) -> bool:
+    name, version = requirement.split("==")
+    parts = filename[:-len(".whl")].split("-")
+    if len(parts) not in (5, 6) or parts[0].lower() != name.replace("-", "_") or parts[1] != version:
+        return False
+    cp = "cp" + PYTHON_VERSION.replace(".", "")
+    prefix, suffix = PLATFORMS[platform][1]
+    return parts[-3] == cp and any(t.startswith(prefix) and t.endswith(suffix) for t in parts[-1].split("."))
+
+
+def fetch_wheels(platform: str, cache: Path = WHEEL_CACHE) -> list[Path]:
+    """The BUNDLED wheels for one Blender platform, downloading only those not in the cache."""
+    cache.mkdir(parents=True, exist_ok=True)
+    found = []
+    for requirement in BUNDLED:
+        def cached():
+            return sorted(p for p in cache.glob("*.whl") if _wheel_fits(p.name, requirement, platform))
+
+        if not cached():
+            subprocess.run([sys.executable, "-m", "pip", "download", "--disable-pip-version-check", "--quiet",
+                            "--only-binary=:all:", "--no-deps", "--implementation", "cp",
+                            "--python-version", PYTHON_VERSION, "--platform", PLATFORMS[platform][0],
+                            "--dest", str(cache), requirement], check=True)
+        wheels = cached()
+        if not wheels:
+            raise SystemExit(f"build_extension: pip found no {requirement} wheel for {platform}")
+        found.append(wheels[-1])
+    return found
+
+
+def _excluded(rel: str, is_dir: bool, patterns: list[str]) -> bool:
+    """The manifest's gitignore-style `paths_exclude_pattern` (the builder applies it again)."""
+    for pattern in patterns:
+        if pattern.endswith("/") and not is_dir:
+            continue
+        body = pattern.strip("/")
+        if fnmatch.fnmatch(rel if pattern.startswith("/") else rel.rpartition("/")[2], body):
+            return True
+    return False
+
+
+def stage_source(stage: Path, platforms: list[str], wheels: list[Path]) -> None:
+    """Copy the shipped part of the tree into `stage`, add wheels/ and a manifest naming them."""
+    text = (ROOT / "blender_manifest.toml").read_text()
+    patterns = tomllib.loads(text).get("build", {}).get("paths_exclude_pattern", [])
+
+    def ignore(directory, names):
+        rel_dir = Path(directory).relative_to(ROOT).as_posix()
+        prefix = "" if rel_dir == "." else rel_dir + "/"
+        return {n for n in names if _excluded(prefix + n, os.path.isdir(os.path.join(directory, n)), patterns)}
+
+    shutil.copytree(ROOT, stage, ignore=ignore)
+    (stage / "wheels").mkdir()
+    for wheel in wheels:
+        shutil.copy2(wheel, stage / "wheels" / wheel.name)
+    listed = "".join(f'  "./wheels/{w.name}",\n' for w in wheels)
+    quoted = ", ".join(f'"{p}"' for p in platforms)
+    text, count = re.subn(r"^platforms\s*=\s*\[[^\]]*\]", f"platforms = [{quoted}]\nwheels = [\n{listed}]",
+                          text, count=1, flags=re.MULTILINE)
+    if count != 1:
+        raise SystemExit("build_extension: blender_manifest.toml has no top-level `platforms = [...]`")
+    (stage / "blender_manifest.toml").write_text(text)
+
+
+def build(output_dir: str | os.PathLike, blender: str | None = None, wheels: bool = True,
+          platforms: list[str] | None = None, cache: Path = WHEEL_CACHE) -> list[Path]:
+    """Build the zip(s) into output_dir, validate each, and return their paths.
+
+    wheels: one zip per platform with that platform's numba/llvmlite wheels; else one zip
+    without them, built straight from the tree.
+    """
     out = Path(output_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
     builder = find_builder(blender)
     started = time.time() - 1.0
-    subprocess.run([*builder, "build", "--source-dir", str(ROOT), "--output-dir", str(out)],
-                   check=True, cwd=ROOT)
+    if wheels:
+        platforms = list(platforms or PLATFORMS)
+        unknown = sorted(set(platforms) - set(PLATFORMS))
+        if unknown:
+            raise SystemExit(f"build_extension: no wheels known for {', '.join(unknown)} "
+                             f"(known: {', '.join(PLATFORMS)})")
+        files = [w for p in platforms for w in fetch_wheels(p, cache)]
+        with tempfile.TemporaryDirectory(prefix="neuvol-stage-") as tmp:
+            stage = Path(tmp) / "neuvol"
+            stage_source(stage, platforms, files)
+            subprocess.run([*builder, "build", "--source-dir", str(stage), "--output-dir", str(out),
+                            "--split-platforms"], check=True, cwd=stage)
+    else:
+        subprocess.run([*builder, "build", "--source-dir", str(ROOT), "--output-dir", str(out)],
+                       check=True, cwd=ROOT)
     built = sorted(p for p in out.glob("neuvol-*.zip") if p.stat().st_mtime >= started)
     if not built:
         raise SystemExit(f"build_extension: Blender's builder wrote no zip into {out}")
     for zip_path in built:
-        subprocess.run([*builder, "validate", str(zip_path)], check=True, cwd=ROOT)
+        subprocess.run([*builder, "validate", str(zip_path)], check=True, cwd=out)
     return built
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--output-dir", required=True, help="directory that receives the zip")
+    parser.add_argument("--output-dir", required=True, help="directory that receives the zip(s)")
     parser.add_argument("--blender", help="Blender binary to build with (default: the bpy module's builder)")
+    parser.add_argument("--platform", action="append", choices=sorted(PLATFORMS), dest="platforms",
+                        help="build for this platform only (repeatable; default: all)")
+    parser.add_argument("--no-wheels", action="store_true",
+                        help="one zip without numba/llvmlite, for a Blender whose Python has numba")
+    parser.add_argument("--wheel-cache", type=Path, default=WHEEL_CACHE, help="where downloaded wheels are kept")
     args = parser.parse_args(argv)
     try:
-        built = build(args.output_dir, args.blender)
+        built = build(args.output_dir, args.blender, wheels=not args.no_wheels, platforms=args.platforms,
+                      cache=args.wheel_cache)
     except subprocess.CalledProcessError as err:
-        print(f"build_extension: Blender's builder failed ({err.cmd[-2]} exited {err.returncode})",
-              file=sys.stderr)
+        print(f"build_extension: {' '.join(map(str, err.cmd[:4]))} ... exited {err.returncode}", file=sys.stderr)
         return 1
     for path in built:
         print(path)

@@ -41,8 +41,14 @@ def _builder():
 
 
 @pytest.fixture(scope="session")
-def extension_zip(tmp_path_factory) -> Path:
-    (zip_path,) = _builder().build(tmp_path_factory.mktemp("dist"))
+def builder():
+    return _builder()
+
+
+@pytest.fixture(scope="session")
+def extension_zip(builder, tmp_path_factory) -> Path:
+    """The development zip: no bundled wheels, since the bpy module's Python has numba already."""
+    (zip_path,) = builder.build(tmp_path_factory.mktemp("dist"), wheels=False)
     return zip_path
 
 
