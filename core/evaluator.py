@@ -26,16 +26,21 @@ class Evaluator:
         self.flat_b = np.concatenate([np.asarray(b, np.float32).ravel() for b in asset.biases])
         self.w_off = np.cumsum([0] + [o * i for o, i in shapes[:-1]]).astype(np.int64)
         self.b_off = np.cumsum([0] + [o for o, _ in shapes[:-1]]).astype(np.int64)
-        # Latent tables (texels, F), decoded once, as the CUDA texture read does per fetch.
+        # Latent tables (texels, F): the quantised bytes themselves (decoded after interpolation,
+        # like the CUDA texture path), and float copies only to blend keyframes in time.
         f = cfg.latent_features
-        self.tables = [np.ascontiguousarray(g.dequantised().reshape(f, -1).T) if f else
-                       np.zeros((1, 0), np.float32) for g in asset.grids]
+        self.q_tables = [np.ascontiguousarray(g.q.reshape(f, -1).T) if f else np.zeros((1, 0), np.uint8)
+                         for g in asset.grids]
+        self.scales = [((g.hi - g.lo) / 255.0).astype(np.float32) for g in asset.grids]
+        self.offsets = [np.asarray(g.lo, np.float32) for g in asset.grids]
+        self._ones = np.ones(f, np.float32)
+        self._zeros = np.zeros(f, np.float32)
         self.res = np.array(cfg.latent_res, dtype=np.int64)
         m = cfg.fourier_features
         self.octaves = (m + 2) // 3
         self.act = kernels_cpu.ACT_IDS[cfg.activation]
         self._blend_key: tuple | None = None
-        self._blend = self.tables[0]
+        self._blend = None
 
     def _time_weights(self, time: float | None) -> tuple[int, int, float, float]:
         """(key a, key b, weight of b, normalised time input) for a time in source frame units."""
@@ -49,21 +54,22 @@ class Evaluator:
         tn = (t - keys[0]) / (keys[-1] - keys[0]) if self.cfg.time_encoding == "direct" else 0.0
         return a, b, float(wb), float(tn)
 
-    def _table(self, a: int, b: int, wb: float) -> np.ndarray:
-        """Latent table at a time: keyframes a and b blended once per call, not per sample."""
+    def _table(self, a: int, b: int, wb: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(table, scale, offset) at a time: keyframe a's bytes, or a and b blended once per call."""
         if wb == 0.0:
-            return self.tables[a]
+            return self.q_tables[a], self.scales[a], self.offsets[a]
         key = (a, b, wb)
         if self._blend_key != key:
-            self._blend = (1 - np.float32(wb)) * self.tables[a] + np.float32(wb) * self.tables[b]
+            deq = [q * sc + of for q, sc, of in ((self.q_tables[k], self.scales[k], self.offsets[k]) for k in (a, b))]
+            self._blend = ((1 - np.float32(wb)) * deq[0] + np.float32(wb) * deq[1]).astype(np.float32)
             self._blend_key = key
-        return self._blend
+        return self._blend, self._ones, self._zeros
 
     def _args(self, u: np.ndarray, time: float | None):
         a, b, wb, tn = self._time_weights(time)
         u = np.ascontiguousarray(u, dtype=np.float32).reshape(-1, 3)
         return (u, np.float32(tn), self.cfg.fourier_features, self.octaves, self.res,
-                self._table(a, b, wb), self.flat_w, self.flat_b,
+                *self._table(a, b, wb), self.flat_w, self.flat_b,
                 self.w_off, self.b_off, self.shapes, self.act)
 
     def sample_raw(self, u: np.ndarray, time: float | None = None) -> np.ndarray:

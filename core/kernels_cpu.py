@@ -57,52 +57,80 @@ def _act_grad(a, x):
 
 
 @njit(inline="always", fastmath=True)
-def _encode_block(u, s0, nb, tn, m, octaves, res, tab, h, z, cidx, cw, cf):
-    """Fill h[:c+F, :nb] with the network input of samples s0..s0+nb; keep corner data for adjoint."""
-    rx, ry, rz = res[0], res[1], res[2]
+def _encode_block(u, s0, nb, tn, m, octaves, res, tab, tscale, toff, h, z, cidx, cw, cf):
+    """Fill h[:c+F, :nb] with the network input of samples s0..s0+nb; keep corner data for adjoint.
+
+    Structure of arrays throughout: every loop over s runs over contiguous rows, so it vectorises;
+    only the latent texel rows are gathered per sample. The table may be the quantised uint8 grid
+    (texel = toff + tscale·q): interpolating q and decoding afterwards is exact, and a 4x smaller
+    table stays in cache.
+    """
+    rx, ry, rz = np.float32(res[0]), np.float32(res[1]), np.float32(res[2])
+    irx, iry, irz = res[0], res[1], res[2]
     nfeat = tab.shape[1]
     base = 4 + 2 * m
+    for ax in range(3):
+        row = h[ax]
+        for s in range(nb):
+            row[s] = u[s0 + s, ax]
     for s in range(nb):
-        px, py, pz = u[s0 + s, 0], u[s0 + s, 1], u[s0 + s, 2]
-        h[0, s] = px
-        h[1, s] = py
-        h[2, s] = pz
         h[3, s] = tn
-        for ax in range(3):
-            p = u[s0 + s, ax]
-            sn = _sin(np.float32(TWO_PI) * p)
-            cs = _sin(np.float32(TWO_PI) * p + np.float32(np.pi / 2))
-            for j in range(octaves):
-                k = 3 * j + ax
-                if k < m:
-                    h[4 + k, s] = sn
-                    h[4 + m + k, s] = cs
-                sn, cs = np.float32(2.0) * sn * cs, np.float32(1.0) - np.float32(2.0) * sn * sn
-        if nfeat == 0:
-            continue
-        gx = min(max(px * rx - np.float32(0.5), np.float32(0.0)), np.float32(rx - 1))
-        gy = min(max(py * ry - np.float32(0.5), np.float32(0.0)), np.float32(ry - 1))
-        gz = min(max(pz * rz - np.float32(0.5), np.float32(0.0)), np.float32(rz - 1))
-        ix = min(int(gx), rx - 2)
-        iy = min(int(gy), ry - 2)
-        iz = min(int(gz), rz - 2)
-        fx, fy, fz = gx - ix, gy - iy, gz - iz
-        cf[0, s], cf[1, s], cf[2, s] = fx, fy, fz
-        b0 = (iz * ry + iy) * rx + ix
+    sn = cf[0]  # scratch rows reused below for the latent fractions
+    cs = cf[1]
+    for ax in range(3):
+        p = h[ax]
+        for s in range(nb):
+            a = np.float32(TWO_PI) * p[s]
+            sn[s] = _sin(a)
+            cs[s] = _sin(a + np.float32(np.pi / 2))
+        for j in range(octaves):
+            k = 3 * j + ax
+            if k < m:
+                hs, hc = h[4 + k], h[4 + m + k]
+                for s in range(nb):
+                    hs[s] = sn[s]
+                    hc[s] = cs[s]
+            for s in range(nb):
+                a_, b_ = sn[s], cs[s]
+                sn[s] = np.float32(2.0) * a_ * b_
+                cs[s] = np.float32(1.0) - np.float32(2.0) * a_ * a_
+    if nfeat == 0:
+        return
+    # corner indices and weights, vectorised over samples
+    fx_, fy_, fz_ = cf[0], cf[1], cf[2]
+    b0 = cidx[0]
+    for s in range(nb):
+        gx = min(max(h[0, s] * rx - np.float32(0.5), np.float32(0.0)), rx - np.float32(1.0))
+        gy = min(max(h[1, s] * ry - np.float32(0.5), np.float32(0.0)), ry - np.float32(1.0))
+        gz = min(max(h[2, s] * rz - np.float32(0.5), np.float32(0.0)), rz - np.float32(1.0))
+        ix = min(np.int64(gx), irx - 2)
+        iy = min(np.int64(gy), iry - 2)
+        iz = min(np.int64(gz), irz - 2)
+        fx_[s], fy_[s], fz_[s] = gx - ix, gy - iy, gz - iz
+        b0[s] = (iz * iry + iy) * irx + ix
+    for k in range(7, -1, -1):  # corner 0 last: it overwrites b0 in place
+        dx, dy, dz = k & 1, (k >> 1) & 1, (k >> 2) & 1
+        off = dz * iry * irx + dy * irx + dx
+        ck, wk = cidx[k], cw[k]
+        for s in range(nb):
+            ck[s] = b0[s] + off
+            wx = fx_[s] if dx else np.float32(1.0) - fx_[s]
+            wy = fy_[s] if dy else np.float32(1.0) - fy_[s]
+            wz = fz_[s] if dz else np.float32(1.0) - fz_[s]
+            wk[s] = wx * wy * wz
+    for s in range(nb):
         zs = z[s]
         zs[:] = 0.0
         for k in range(8):
-            dx, dy, dz = k & 1, (k >> 1) & 1, (k >> 2) & 1
-            w = (fx if dx else 1 - fx) * (fy if dy else 1 - fy) * (fz if dz else 1 - fz)
-            t = b0 + dz * ry * rx + dy * rx + dx
-            cidx[k, s] = t
-            cw[k, s] = w
-            row = tab[t]
+            w = cw[k, s]
+            row = tab[cidx[k, s]]
             for f in range(nfeat):
                 zs[f] += w * row[f]
     for f in range(nfeat):
+        hr = h[base + f]
+        sc, of = tscale[f], toff[f]
         for s in range(nb):
-            h[base + f, s] = z[s, f]
+            hr[s] = of + sc * z[s, f]
 
 
 @njit(inline="always", fastmath=True)
@@ -126,7 +154,7 @@ def _act_row(a, x, y):
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def forward(u, tn, m, octaves, res, tab, flat_w, flat_b, w_off, b_off, shapes, act):
+def forward(u, tn, m, octaves, res, tab, tscale, toff, flat_w, flat_b, w_off, b_off, shapes, act):
     """Unclamped network output for u (N, 3) float32."""
     n = u.shape[0]
     nfeat = tab.shape[1]
@@ -143,7 +171,7 @@ def forward(u, tn, m, octaves, res, tab, flat_w, flat_b, w_off, b_off, shapes, a
         cw = np.empty((8, BLOCK), dtype=np.float32)
         cf = np.empty((3, BLOCK), dtype=np.float32)
         z = np.empty((BLOCK, max(nfeat, 1)), dtype=np.float32)
-        _encode_block(u, s0, nb, tn, m, octaves, res, tab, h, z, cidx, cw, cf)
+        _encode_block(u, s0, nb, tn, m, octaves, res, tab, tscale, toff, h, z, cidx, cw, cf)
         for li in range(nl):
             o_n, i_n = shapes[li, 0], shapes[li, 1]
             _layer(flat_w[w_off[li]:w_off[li] + o_n * i_n].reshape(o_n, i_n),
@@ -157,7 +185,7 @@ def forward(u, tn, m, octaves, res, tab, flat_w, flat_b, w_off, b_off, shapes, a
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def adjoint(u, tn, m, octaves, res, tab, flat_w, flat_b, w_off, b_off, shapes, act):
+def adjoint(u, tn, m, octaves, res, tab, tscale, toff, flat_w, flat_b, w_off, b_off, shapes, act):
     """Unclamped output (N,) and d output / d u (N, 3): forward keeping pre-activations, then one
     backward pass through the layers, the Fourier features and the latent interpolation."""
     n = u.shape[0]
@@ -180,7 +208,7 @@ def adjoint(u, tn, m, octaves, res, tab, flat_w, flat_b, w_off, b_off, shapes, a
         cw = np.empty((8, BLOCK), dtype=np.float32)
         cf = np.empty((3, BLOCK), dtype=np.float32)
         z = np.empty((BLOCK, max(nfeat, 1)), dtype=np.float32)
-        _encode_block(u, s0, nb, tn, m, octaves, res, tab, h, z, cidx, cw, cf)
+        _encode_block(u, s0, nb, tn, m, octaves, res, tab, tscale, toff, h, z, cidx, cw, cf)
         h0[:, :] = h
         for li in range(nl):
             o_n, i_n = shapes[li, 0], shapes[li, 1]
@@ -245,8 +273,8 @@ def adjoint(u, tn, m, octaves, res, tab, flat_w, flat_b, w_off, b_off, shapes, a
                     dx, dy, dz = k & 1, (k >> 1) & 1, (k >> 2) & 1
                     t = cidx[k, s]
                     val = np.float32(0.0)
-                    for f in range(nfeat):
-                        val += h[base + f, s] * tab[t, f]
+                    for f in range(nfeat):  # the offset drops out: corner weights sum to 1
+                        val += h[base + f, s] * tscale[f] * tab[t, f]
                     ax_ = fx if dx else 1 - fx
                     ay_ = fy if dy else 1 - fy
                     az_ = fz if dz else 1 - fz

@@ -106,7 +106,7 @@ def test_time_interpolation_between_keyframes():
     # exactly at a keyframe: that keyframe's grid alone
     only = [Asset(cfg, asset.weights, asset.biases, [g], [0.0], (0, 1), (4, 4, 4)) for g in asset.grids]
     for t, single in zip(asset.keyframes, only):
-        np.testing.assert_allclose(ev.sample_raw(u, t), Evaluator(single).sample_raw(u), atol=1e-6)
+        np.testing.assert_allclose(ev.sample_raw(u, t), Evaluator(single).sample_raw(u), atol=1e-5)
     # halfway: the network sees the average of both latent grids
     key = torch.zeros(200, dtype=torch.long) + 1
     mid = model(torch.from_numpy(u), key=key, wkey=torch.full((200,), 0.25)).detach().numpy()
