@@ -1,13 +1,18 @@
 """Render Neural Volume: the active neural volume from the scene camera into a Blender Image.
 
 The image holds the renderer's premultiplied linear RGBA (row 0 at the top, flipped into
-Blender's bottom-up pixel order); optionally an EXR with RGBA and depth (Z) is written too.
+Blender's bottom-up pixel order); optionally an EXR with RGBA and depth (Z) is written too, and
+the image is composited over the regular render result (`compositing.py`).
 """
 from __future__ import annotations
+
+import os
+import tempfile
 
 import bpy
 import numpy as np
 
+from .compositing import composite_over_render
 from .look import object_box, render_settings, scene_camera, transfer_function
 from .objects import active_neural_object
 from .properties import BLEND_RELATIVE
@@ -31,20 +36,38 @@ def store_image(rgba: np.ndarray, name: str = IMAGE_NAME):
     return image
 
 
-def write_exr(path: str, rgba: np.ndarray, depth: np.ndarray, image) -> bool:
-    """RGBA + Z through core.image_io when OpenEXR is importable, else RGBA via Blender; returns
-    whether depth was written."""
+def write_exr(path: str, rgba: np.ndarray, depth: np.ndarray) -> None:
+    """RGBA + Z (float32, premultiplied) through the OpenImageIO that Blender bundles, else the
+    OpenEXR module core.image_io uses; written to a temporary file and moved into place."""
+    from ..core.errors import NeuvolError
+
+    folder = os.path.dirname(path) or "."
+    if not os.path.isdir(folder):
+        raise NeuvolError(f"{path}: folder {folder} does not exist")
+    getattr(bpy.utils, "expose_bundled_modules", lambda: None)()  # bpy module: put OIIO on sys.path
     try:
+        import OpenImageIO as oiio
+    except ImportError:
         from ..core.image_io import save_exr
 
-        import OpenEXR  # noqa: F401  (Blender's Python does not ship it)
-    except ImportError:
-        image.filepath_raw = path
-        image.file_format = "OPEN_EXR"
-        image.save()
-        return False
-    save_exr(path, rgba, depth)
-    return True
+        save_exr(path, rgba, depth)
+        return
+    height, width = rgba.shape[:2]
+    spec = oiio.ImageSpec(width, height, 5, "float")
+    spec.channelnames = ("R", "G", "B", "A", "Z")
+    spec.alpha_channel, spec.z_channel = 3, 4
+    spec.attribute("compression", "zip")
+    pixels = np.dstack([rgba, depth]).astype(np.float32)
+    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=".tmp.exr", dir=folder)
+    os.close(fd)
+    try:
+        out = oiio.ImageOutput.create(tmp)
+        if out is None or not out.open(tmp, spec) or not out.write_image(pixels) or not out.close():
+            raise NeuvolError(f"{path}: cannot write EXR ({oiio.geterror() if out is None else out.geterror()})")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 class NEUVOL_OT_render(bpy.types.Operator):
@@ -84,9 +107,11 @@ class NEUVOL_OT_render(bpy.types.Operator):
         message = f"Rendered {obj.name} into image '{image.name}' ({camera.width}x{camera.height}, {result.seconds:.1f} s)"
         if path:
             path = bpy.path.abspath(path)
-            if not write_exr(path, result.rgba, result.depth, image):
-                self.report({"WARNING"}, "OpenEXR module missing: the EXR has RGBA but no depth")
+            write_exr(path, result.rgba, result.depth)
             message += f", {path}"
+        if scene.neuvol.composite:
+            composite_over_render(scene, image)
+            message += ", composited over the render result"
         self.report({"INFO"}, message)
         return {"FINISHED"}
 

@@ -102,6 +102,9 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
 class NeuvolSceneSettings(bpy.types.PropertyGroup):
     exr_path: bpy.props.StringProperty(name="EXR", subtype="FILE_PATH", options=BLEND_RELATIVE,
                                        description="Also write the neural render (RGBA + depth) here; empty = don't")
+    composite: bpy.props.BoolProperty(name="Composite over Render", default=False,
+                                      description="After Render Neural Volume, put its image in front of the "
+                                                  "regular render result in the compositor (Alpha Over)")
 
 
 CLASSES = (NeuvolObjectSettings, NeuvolSceneSettings)

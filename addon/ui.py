@@ -118,6 +118,7 @@ class NEUVOL_PT_output(bpy.types.Panel):
         layout = self.layout
         s = active_neural_object(context).neuvol
         layout.prop(context.scene.neuvol, "exr_path")
+        layout.prop(context.scene.neuvol, "composite")
         layout.operator("neuvol.render", icon="RENDER_STILL", text="Render Neural Volume")
         layout.prop(s, "decode_resolution")
         layout.operator("neuvol.decode_to_volume", icon="VOLUME_DATA", text="Decode to Volume")

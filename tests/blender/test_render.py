@@ -143,3 +143,56 @@ def test_operators_report_user_errors(blank, fuel_asset, tmp_path):
     import_asset(fuel_asset)
     with pytest.raises(RuntimeError, match="poll"):  # no scene camera
         bpy.ops.neuvol.render()
+
+
+def emission_backdrop(context, color):
+    """A large emitting quad behind the origin: a constant, noise-free Cycles background."""
+    mesh = bpy.data.meshes.new("Backdrop")
+    mesh.from_pydata([(-50, 4, -50), (50, 4, -50), (50, 4, 50), (-50, 4, 50)], [], [(0, 1, 2, 3)])
+    material = bpy.data.materials.new("Backdrop")
+    nodes = material.node_tree.nodes
+    for node in list(nodes):
+        nodes.remove(node)
+    emission = nodes.new("ShaderNodeEmission")
+    emission.inputs["Color"].default_value = (*color, 1.0)
+    output = nodes.new("ShaderNodeOutputMaterial")
+    material.node_tree.links.new(emission.outputs[0], output.inputs["Surface"])
+    mesh.materials.append(material)
+    obj = bpy.data.objects.new("Backdrop", mesh)
+    context.scene.collection.objects.link(obj)
+    return obj
+
+
+def test_neural_render_is_composited_over_the_render_result(blank, fuel_asset, tmp_path):
+    from neuvol.core.image_io import load_exr
+
+    obj = import_asset(fuel_asset)
+    obj.scale = (1.0, 0.6, 0.5)
+    obj.location = (0.0, 0.0, 0.0)
+    obj.neuvol.density_scale = 3.0
+    add_camera(blank)
+    scene = blank.scene
+    scene.neuvol.composite = True
+    assert bpy.ops.neuvol.render() == {"FINISHED"}
+    assert bpy.ops.neuvol.render() == {"FINISHED"}  # a second render reuses the nodes
+    pixels = np.empty(40 * 30 * 4, dtype=np.float32)
+    bpy.data.images["Neural Volume Render"].pixels.foreach_get(pixels)
+    neural = pixels.reshape(30, 40, 4)[::-1]
+    assert 0.05 < neural[..., 3].max() and (neural[..., 3] == 0).any()
+
+    compositing = addon_module("compositing")
+    tree, _ = compositing.compositor_tree(scene)
+    assert sum(n.name == compositing.OVER_NODE for n in tree.nodes) == 1
+    backdrop = (0.2, 0.3, 0.4)
+    emission_backdrop(blank, backdrop)
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.samples = 1
+    scene.cycles.use_denoising = False
+    scene.render.film_transparent = False
+    scene.render.image_settings.file_format = "OPEN_EXR"
+    scene.render.filepath = str(tmp_path / "composited.exr")
+    bpy.ops.render.render(write_still=True)
+    got, _ = load_exr(tmp_path / "composited.exr")
+    want = neural + (1.0 - neural[..., 3:]) * np.array([*backdrop, 1.0], dtype=np.float32)
+    np.testing.assert_allclose(got, want, atol=2e-3)
