@@ -63,7 +63,8 @@ def main() -> int:
 
     bpy.ops.neuvol.decode_to_volume()
     print(f"decoded to native Volume object {s.decoded.name}: {s.decoded.data.filepath}")
-    # Normalised density 0..1 over a 2-unit box is thin smoke; thicken it for the picture.
+    # Cycles 5.0 renders leaf-node VDB data far thinner than its density (docs/blender.md, "Known
+    # problem"); a high density makes the decoded volume visible.
     s.decoded.data.materials[0].node_tree.nodes["Principled Volume"].inputs["Density"].default_value = 20.0
     sun = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN"))
     sun.data.energy = 5.0
