@@ -102,6 +102,8 @@ class KernelVariant:
             "NV_ACT": ACTIVATIONS.index(self.activation), "NV_GRAD": GRADIENTS.index(self.gradient),
             "NV_FP32ACC": int(self.fp32_accum), "NV_WARPS": self.warps,
         }
+        if self.channels >= 96:
+            d["NV_WIDE"] = 1  # launch bounds without a minimum block count (cuda/fvsrn.cuh)
         if self.kernel == "render":
             d["NV_MODE"] = RENDER_MODES.index(self.render_mode)
         return d

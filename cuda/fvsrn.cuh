@@ -18,6 +18,15 @@
 #error "compile with -DNV_CHANNELS -DNV_HIDDEN -DNV_LATENT -DNV_ACT -DNV_GRAD -DNV_FP32ACC -DNV_WARPS"
 #endif
 
+// ptxas's register heuristics: a minimum of one block per SM lets the narrow networks take the
+// registers they need (without it a few spill); for wide networks (NV_WIDE, set by the host for
+// >= 96 channels) it makes ptxas aim at the 255 cap and spill, so they get plain bounds.
+#if defined(NV_WIDE) && NV_WIDE
+#define NV_BOUNDS __launch_bounds__(NV_WARPS * 32)
+#else
+#define NV_BOUNDS __launch_bounds__(NV_WARPS * 32, 1)
+#endif
+
 typedef unsigned int u32;
 typedef unsigned short u16;
 typedef unsigned long long u64;

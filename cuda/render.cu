@@ -203,7 +203,7 @@ __device__ __forceinline__ float density_grad(const nv::Warp& w, const RenderPar
 
 }  // namespace
 
-extern "C" __global__ void __launch_bounds__(NV_WARPS * 32, 1) fvsrn_render(const RenderParams p) {
+extern "C" __global__ void NV_BOUNDS fvsrn_render(const RenderParams p) {
   extern __shared__ uint4 smem_raw[];
   const nv::Warp w = nv::warp_setup((unsigned char*)smem_raw, p.blob, p.affine);
   const unsigned FULL = 0xffffffffu;

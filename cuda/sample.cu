@@ -16,7 +16,7 @@ struct SampleParams {
   int pad;
 };
 
-extern "C" __global__ void __launch_bounds__(NV_WARPS * 32, 1) fvsrn_sample(const SampleParams p) {
+extern "C" __global__ void NV_BOUNDS fvsrn_sample(const SampleParams p) {
   extern __shared__ uint4 smem_raw[];
   const nv::Warp w = nv::warp_setup((unsigned char*)smem_raw, p.blob, p.affine);
   const int warp = threadIdx.x >> 5;

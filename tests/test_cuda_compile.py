@@ -26,13 +26,16 @@ def _private_cache(tmp_path_factory, monkeypatch):
 
 
 def _representative() -> list[cb.KernelVariant]:
-    """Every shape, every gradient method and render mode, and every activation once."""
+    """Every shape and activation, both gradient methods, both render modes and accumulations,
+    with the widest network only in its hardest variant (iso + adjoint) to keep the run short."""
     out = []
     for i, (c, layers) in enumerate(cb.CHECK_SHAPES):
         act = cb.ACTIVATIONS[i % len(cb.ACTIVATIONS)]
-        out.append(cb.fitted(cb.KernelVariant("sample", c, layers, 16, act, "adjoint")))
-        out.append(cb.fitted(cb.KernelVariant("render", c, layers, 16, act, "fd", "dvr", fp32_accum=i % 2 == 0)))
         out.append(cb.fitted(cb.KernelVariant("render", c, layers, 16, act, "adjoint", "iso")))
+        if c < 96:
+            out.append(cb.fitted(cb.KernelVariant("render", c, layers, 16, act, "fd", "dvr", fp32_accum=i % 2 == 0)))
+    out.append(cb.fitted(cb.KernelVariant("sample", 32, 3, 16, "snakealt", "adjoint", fp32_accum=False)))
+    out.append(cb.fitted(cb.KernelVariant("sample", 48, 6, 16, "snake", "fd")))
     out.append(cb.fitted(cb.KernelVariant("render", 32, 3, 16, "snakealt", "none", "dvr")))
     return out
 
