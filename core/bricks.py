@@ -38,8 +38,8 @@ def brick_grid_bytes(dims: tuple[int, int, int], brick: int = DEFAULT_BRICK) -> 
     return bz * by * bx * 2
 
 
-def _dilate(v: np.ndarray, op) -> np.ndarray:
-    """3x3x3 min or max filter with edge clamping, one axis at a time (numpy only, so Blender's
+def dilate(v: np.ndarray, op) -> np.ndarray:
+    """3x3x3 min or max (or logical or) filter with edge clamping, one axis at a time (numpy only, so Blender's
     Python needs no scipy)."""
     out = v
     for axis in range(3):
@@ -54,8 +54,8 @@ def compute_brick_grid(values: np.ndarray, brick: int = DEFAULT_BRICK) -> BrickG
     """Brick ranges of a normalised (Z, Y, X) field sampled at voxel centres."""
     v = np.asarray(values, dtype=np.float32)
     # Dilate by one voxel so each brick covers the samples trilinear filtering mixes into it.
-    vmin = _dilate(v, np.minimum)
-    vmax = _dilate(v, np.maximum)
+    vmin = dilate(v, np.minimum)
+    vmax = dilate(v, np.maximum)
     shape = brick_grid_shape((v.shape[2], v.shape[1], v.shape[0]), brick)
     pad = [(0, s * brick - n) for s, n in zip(shape, v.shape)]
     vmin = np.pad(vmin, pad, mode="edge")

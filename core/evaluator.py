@@ -1,8 +1,9 @@
 """Forward (and adjoint) pass of a quantised fV-SRN asset on the CPU: decode, point sampling and
 the CPU renderer all go through here, so none of them needs torch.
 
-The arithmetic lives in `kernels_cpu` (fused, compiled with numba); this module prepares the
-float32 weights and dequantised latent tables once per asset and handles time.
+Samples go through in chunks that stay in cache: numba kernels (`kernels_cpu`) encode them and
+apply activations, numpy's BLAS does the layer products. This module prepares the float32
+weights and latent tables once per asset and handles time.
 """
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ from . import kernels_cpu
 from .asset import Asset
 from .errors import NeuvolError
 
+CHUNK = 16384  # samples per pass: activations of a chunk stay in the L2/L3 cache
+
 
 class Evaluator:
     """Evaluates an asset's network at arbitrary normalised positions (and times)."""
@@ -20,12 +23,9 @@ class Evaluator:
         self.asset = asset
         cfg = asset.config
         self.cfg = cfg
-        shapes = cfg.layer_shapes()
-        self.shapes = np.array(shapes, dtype=np.int64)
-        self.flat_w = np.concatenate([np.asarray(w, np.float32).ravel() for w in asset.weights])
-        self.flat_b = np.concatenate([np.asarray(b, np.float32).ravel() for b in asset.biases])
-        self.w_off = np.cumsum([0] + [o * i for o, i in shapes[:-1]]).astype(np.int64)
-        self.b_off = np.cumsum([0] + [o for o, _ in shapes[:-1]]).astype(np.int64)
+        self.wt = [np.ascontiguousarray(np.asarray(w, np.float32).T) for w in asset.weights]
+        self.w = [np.ascontiguousarray(np.asarray(w, np.float32)) for w in asset.weights]
+        self.b = [np.asarray(b, np.float32) for b in asset.biases]
         # Latent tables (texels, F): the quantised bytes themselves (decoded after interpolation,
         # like the CUDA texture path), and float copies only to blend keyframes in time.
         f = cfg.latent_features
@@ -36,8 +36,6 @@ class Evaluator:
         self._ones = np.ones(f, np.float32)
         self._zeros = np.zeros(f, np.float32)
         self.res = np.array(cfg.latent_res, dtype=np.int64)
-        m = cfg.fourier_features
-        self.octaves = (m + 2) // 3
         self.act = kernels_cpu.ACT_IDS[cfg.activation]
         self._blend_key: tuple | None = None
         self._blend = None
@@ -65,16 +63,28 @@ class Evaluator:
             self._blend_key = key
         return self._blend, self._ones, self._zeros
 
-    def _args(self, u: np.ndarray, time: float | None):
+    def _inputs(self, u: np.ndarray, time: float | None):
         a, b, wb, tn = self._time_weights(time)
         u = np.ascontiguousarray(u, dtype=np.float32).reshape(-1, 3)
-        return (u, np.float32(tn), self.cfg.fourier_features, self.octaves, self.res,
-                *self._table(a, b, wb), self.flat_w, self.flat_b,
-                self.w_off, self.b_off, self.shapes, self.act)
+        return u, np.float32(tn), self._table(a, b, wb)
+
+    def _encode(self, u: np.ndarray, tn, table) -> np.ndarray:
+        tab, scale, off = table
+        h = np.empty((u.shape[0], self.cfg.input_width), dtype=np.float32)
+        kernels_cpu.encode(u, tn, self.cfg.fourier_features, self.res, tab, scale, off, h)
+        return h
 
     def sample_raw(self, u: np.ndarray, time: float | None = None) -> np.ndarray:
         """Unclamped network output (normalised units) at positions u (N, 3) in [0, 1]^3."""
-        return kernels_cpu.forward(*self._args(u, time))
+        u, tn, table = self._inputs(u, time)
+        out = np.empty(u.shape[0], dtype=np.float32)
+        for i in range(0, u.shape[0], CHUNK):
+            h = self._encode(u[i:i + CHUNK], tn, table)
+            for wt, b in zip(self.wt[:-1], self.b[:-1]):
+                h = h @ wt
+                kernels_cpu.bias_act(h, b, self.act)
+            out[i:i + CHUNK] = (h @ self.wt[-1])[:, 0] + self.b[-1][0]
+        return out
 
     def sample(self, u: np.ndarray, time: float | None = None) -> np.ndarray:
         """Normalised density in [0, 1] at u (N, 3)."""
@@ -84,7 +94,25 @@ class Evaluator:
         """Values (N,) in [0, 1] and the analytic gradient d value / d u (N, 3) by the adjoint
         method: one backward pass through the MLP and the latent interpolation. The gradient is
         that of the unclamped network output, so shading stays defined where values clip."""
-        out, grad = kernels_cpu.adjoint(*self._args(u, time))
+        u, tn, table = self._inputs(u, time)
+        out = np.empty(u.shape[0], dtype=np.float32)
+        grad = np.empty((u.shape[0], 3), dtype=np.float32)
+        for i in range(0, u.shape[0], CHUNK):
+            uc = u[i:i + CHUNK]
+            h0 = self._encode(uc, tn, table)
+            h, pre = h0, []
+            for wt, b in zip(self.wt[:-1], self.b[:-1]):
+                h = h @ wt
+                p = np.empty_like(h)
+                kernels_cpu.bias_act_keep(h, b, self.act, p)
+                pre.append(p)
+            out[i:i + CHUNK] = (h @ self.wt[-1])[:, 0] + self.b[-1][0]
+            g = np.repeat(self.w[-1], len(uc), axis=0)
+            for w, p in zip(self.w[-2::-1], pre[::-1]):
+                kernels_cpu.times_act_grad(g, p, self.act)
+                g = g @ w
+            kernels_cpu.input_gradient(uc, g, h0, self.cfg.fourier_features, self.res, table[0], table[1],
+                                       grad[i:i + CHUNK])
         return np.clip(out, 0.0, 1.0), grad
 
 

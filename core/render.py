@@ -15,6 +15,7 @@ from typing import Callable
 
 import numpy as np
 
+from .bricks import dilate
 from .camera import Camera
 from .errors import NeuvolError
 from .field import Field, check_gradient_method
@@ -103,9 +104,17 @@ def skip_distances(empty: np.ndarray | None) -> np.ndarray | None:
         return None
     if empty.all():
         return np.full(empty.shape, np.iinfo(np.int32).max // 4, dtype=np.int32)
-    from scipy.ndimage import distance_transform_cdt
-
-    return distance_transform_cdt(empty, metric="chessboard").astype(np.int32)
+    # Grow the occupied set one chessboard step at a time (brick grids are small; numpy only,
+    # so Blender's Python needs no scipy).
+    dist = np.zeros(empty.shape, dtype=np.int32)
+    reached = ~empty
+    k = 0
+    while not reached.all():
+        k += 1
+        grown = dilate(reached, np.logical_or)
+        dist[grown & ~reached] = k
+        reached = grown
+    return dist
 
 
 def _tile_rays(camera: Camera, x0: int, y0: int, w: int, h: int, inv_box: np.ndarray,

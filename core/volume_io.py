@@ -74,10 +74,11 @@ def import_openvdb() -> ModuleType:
     package with find_spec (which does not import it: importing bpy starts Blender) and import
     openvdb from there.
     """
-    try:
-        return importlib.import_module("openvdb")
-    except ImportError:
-        pass
+    for name in ("openvdb", "pyopenvdb"):  # Blender before 4.4 names its module pyopenvdb
+        try:
+            return importlib.import_module(name)
+        except ImportError:
+            pass
     try:
         spec = importlib.util.find_spec("bpy")
     except (ImportError, ValueError):

@@ -272,3 +272,15 @@ def test_bad_settings_are_user_errors():
         render(field, cam, constant_tf(0.1), RenderSettings(gradient_method="cubic"))
     with pytest.raises(NeuvolError, match="affine"):
         render(field, cam, constant_tf(0.1), RenderSettings(), np.ones((4, 4)))
+
+
+def test_skip_distances_match_scipys_chessboard_transform():
+    from scipy.ndimage import distance_transform_cdt
+
+    from neuvol.core.render import skip_distances
+
+    rng = np.random.default_rng(0)
+    for p in (0.5, 0.9, 0.99):
+        empty = rng.random((7, 9, 11)) < p
+        empty[3, 4, 5] = False
+        assert np.array_equal(skip_distances(empty), distance_transform_cdt(empty, metric="chessboard"))

@@ -47,7 +47,6 @@ PROBE = textwrap.dedent("""
 """)
 
 
-@pytest.mark.xfail(strict=True, reason="core/render.py skip_distances imports scipy.ndimage at render time")
 def test_render_decode_and_vdb_export_need_only_numpy_and_numba(fuel_asset, tmp_path):
     run = subprocess.run([sys.executable, "-c", PROBE, str(fuel_asset), ",".join(NOT_IN_BLENDER),
                           str(tmp_path / "d.vdb")], cwd=ROOT, capture_output=True, text=True, timeout=300)
