@@ -17,7 +17,7 @@ def _modules():
 def register() -> None:
     import bpy
 
-    from . import ops_compress, ops_import, overlay, properties, storage
+    from . import frames, ops_compress, ops_import, overlay, properties, storage
 
     for module in _modules():
         for cls in module.CLASSES:
@@ -25,6 +25,7 @@ def register() -> None:
             _registered.append(cls)
     properties.register_properties()
     storage.register_handlers()
+    frames.register_handlers()
     overlay.register_overlay()
     bpy.types.TOPBAR_MT_file_import.append(ops_import.menu_import)
     bpy.types.STATUSBAR_HT_header.append(ops_compress.draw_status)
@@ -33,12 +34,13 @@ def register() -> None:
 def unregister() -> None:
     import bpy
 
-    from . import ops_compress, ops_import, overlay, properties, storage
+    from . import frames, ops_compress, ops_import, overlay, properties, storage
 
     bpy.types.STATUSBAR_HT_header.remove(ops_compress.draw_status)
     bpy.types.TOPBAR_MT_file_import.remove(ops_import.menu_import)
     ops_compress.kill_all()
     overlay.unregister_overlay()
+    frames.unregister_handlers()
     storage.unregister_handlers()
     properties.unregister_properties()
     while _registered:

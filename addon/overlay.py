@@ -72,13 +72,14 @@ def make_render_job(obj, region, region_3d):
     """Everything bpy-side is read now; the returned job(scale) -> job(keep_going) runs anywhere."""
     from ..core.evaluator import AssetField
     from ..core.render import render
+    from .frames import object_time
 
     asset = load_object_asset(obj)
     tf = transfer_function(obj)
     box = object_box(obj)
     settings = render_settings(obj, threads=1)
     cameras = {s: view_camera(region, region_3d, s) for s in SCALES}
-    field_ = AssetField(asset)
+    field_ = AssetField(asset, object_time(obj))
 
     def for_scale(scale):
         def job(keep_going):

@@ -89,6 +89,7 @@ def main() -> int:
     ap.add_argument("--time-encoding", choices=("latent", "direct"), default="latent")
     ap.add_argument("--sampling", choices=("uniform", "density", "adaptive"), default="uniform")
     ap.add_argument("--frames", help="a subset of frames (A-B[:STEP]) for a quick check")
+    ap.add_argument("--no-per-frame", action="store_true", help="skip the per-frame assets (half the run time)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results"))
     args = ap.parse_args()
@@ -121,18 +122,24 @@ def main() -> int:
         nn_mse.append(mse(seq.data[i].astype(np.float32), decode(r.asset, time=float(n))))
     lerp_mse = keyframe_lerp(seq, keys)
     lerp_bytes = sum(seq.frame_bytes[seq.frames.index(int(k))] for k in keys)
-    pf_mse, pf_bytes, pf_seconds = per_frame_assets(seq, len(r.asset_bytes), args.time_limit, args.seed)
+    methods = {"fv-srn (one asset)": nn_mse, "keyframe lerp": lerp_mse}
+    sizes = {"fv-srn (one asset)": len(r.asset_bytes), "keyframe lerp": lerp_bytes}
+    seconds = {"fv-srn (one asset)": r.train_seconds, "keyframe lerp": 0.0}
+    if not args.no_per_frame:
+        name = "per-frame assets"
+        methods[name], sizes[name], seconds[name] = per_frame_assets(seq, len(r.asset_bytes), args.time_limit,
+                                                                     args.seed)
 
     unseen = [i for i, n in enumerate(seq.frames) if not seen[n]]
     trained = [i for i, n in enumerate(seq.frames) if seen[n]]
-    methods = {"fv-srn (one asset)": nn_mse, "keyframe lerp": lerp_mse, "per-frame assets": pf_mse}
-    sizes = {"fv-srn (one asset)": len(r.asset_bytes), "keyframe lerp": lerp_bytes, "per-frame assets": pf_bytes}
-    seconds = {"fv-srn (one asset)": r.train_seconds, "keyframe lerp": 0.0, "per-frame assets": pf_seconds}
 
     def sel(v, idx):
         return [v[i] for i in idx]
 
     lines = [
+        f"Source: {seq.nbytes} voxel bytes over all frames' own boxes ({dense} as {len(seq.frames)} dense union boxes); "
+        f"budget 1:{args.ratio:g} = {budget} bytes; sampling {args.sampling}.",
+        "",
         f"Smoke plume, {len(seq.frames)} frames {seq.frames[0]}-{seq.frames[-1]}, keyframes {', '.join(f'{k:g}' for k in keys)}, "
         f"fv-srn trained on {len(trained)} frames (every {args.train_every} + keyframes), time encoding "
         f"{args.time_encoding}, latent grid {'x'.join(map(str, r.asset.config.latent_res))}x16, "
@@ -153,7 +160,8 @@ def main() -> int:
                      f"{row['mean_unseen_db']:.2f} |")
     gain = summary["fv-srn (one asset)"]["pooled_unseen_db"] - summary["keyframe lerp"]["pooled_unseen_db"]
     lines += ["", f"fv-srn minus keyframe lerp on unseen frames (pooled): {gain:+.2f} dB", "",
-              "| frame | seen | fv-srn dB | keyframe lerp dB | per-frame assets dB |", "|---:|:---:|---:|---:|---:|"]
+              "| frame | seen | " + " | ".join(f"{m} dB" for m in methods) + " |",
+              "|---:|:---:|" + "---:|" * len(methods)]
     per_frame = []
     for i, n in enumerate(seq.frames):
         vals = [psnr_from_mse(v[i], rng) for v in methods.values()]
@@ -174,7 +182,8 @@ def main() -> int:
     fig, ax = plt.subplots(figsize=(9, 4.5))
     f = np.array(seq.frames)
     for name, v in methods.items():
-        ax.plot(f, [psnr_from_mse(m, rng) for m in v], label=name, marker="." if name.startswith("fv") else None)
+        label = name + (" (exact at keyframes)" if name == "keyframe lerp" else "")
+        ax.plot(f, [psnr_from_mse(m, rng) for m in v], label=label, marker="." if name.startswith("fv") else None)
     ax.scatter(f[unseen], [psnr_from_mse(nn_mse[i], rng) for i in unseen], facecolors="none", edgecolors="k",
                zorder=3, label="fv-srn, frame not trained")
     for k in keys:

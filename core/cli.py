@@ -170,6 +170,15 @@ def _asset_summary(path: str, asset) -> dict:
     }
 
 
+def _sequence_lines(s: dict) -> list[str]:
+    seq = s.get("sequence")
+    if not seq:
+        return []
+    f, k = seq["frames"], s["keyframes"]
+    return [f"  sequence  {len(f)} frames {f[0]}-{f[-1]}, {len(seq['trained'])} trained, time encoding "
+            f"{s['network']['time_encoding']}, keyframes at {', '.join(f'{t:g}' for t in k)}"]
+
+
 def cmd_info(args) -> int:
     from .asset import load_asset
 
@@ -184,7 +193,7 @@ def cmd_info(args) -> int:
         f"  network   {n['hidden_layers']}x{n['channels']} {n['activation']}, latent grid "
         f"{'x'.join(map(str, n['latent_res']))}x{n['latent_features']}, {len(s['keyframes'])} keyframe(s)",
         f"  training  {s['epochs']} epochs, {s['train_seconds']} s ({s['training'].get('stopped', '?')})",
-    ])
+    ] + _sequence_lines(s))
     _print(args, s, text)
     return 0
 
