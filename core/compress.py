@@ -171,7 +171,7 @@ def compress(volume: Volume, settings: CompressSettings,
                           f"(header reserve {HEADER_RESERVE})")
     asset = load_asset_bytes(blob)
     return CompressResult(asset, blob, p, err, volume.nbytes / len(blob), volume.nbytes,
-                          time.perf_counter() - t0, result.epochs, result.stopped)
+                          result.seconds, result.epochs, result.stopped)
 
 
 def keyframe_times(frames: list[int], every: int) -> list[float]:

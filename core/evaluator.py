@@ -54,8 +54,9 @@ class Evaluator:
 
     def _table(self, a: int, b: int, wb: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(table, scale, offset) at a time: keyframe a's bytes, or a and b blended once per call."""
-        if wb == 0.0:
-            return self.q_tables[a], self.scales[a], self.offsets[a]
+        if wb in (0.0, 1.0):  # exactly on a keyframe: its own bytes, bit-identical to a single grid
+            k = a if wb == 0.0 else b
+            return self.q_tables[k], self.scales[k], self.offsets[k]
         key = (a, b, wb)
         if self._blend_key != key:
             deq = [q * sc + of for q, sc, of in ((self.q_tables[k], self.scales[k], self.offsets[k]) for k in (a, b))]

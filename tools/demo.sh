@@ -8,7 +8,7 @@ nv="$root/.venv/bin/neuvol"
 src="$root/examples/data/neghip_66x66x66_uint8.raw"
 out="$root/out/demo"
 mkdir -p "$out"
-"$nv" compress "$src" -o "$out/neghip.nvol" --ratio 10 --time-limit "${NEUVOL_DEMO_SECONDS:-90}"
+"$nv" compress "$src" -o "$out/neghip.nvol" --ratio 10 --time-limit "${NEUVOL_DEMO_SECONDS:-80}"
 "$nv" evaluate "$out/neghip.nvol" "$src"
 "$nv" render "$out/neghip.nvol" -o "$out/neghip_asset.png" --tf fire --width 384 --height 384
 "$nv" render "$src" -o "$out/neghip_reference.png" --tf fire --width 384 --height 384
