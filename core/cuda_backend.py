@@ -259,16 +259,33 @@ def _sources() -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted(CUDA_DIR.glob("*.cu*"))}
 
 
-def _options(v: KernelVariant, arch: str) -> list[str]:
+# ptxas's register allocation for the wide networks reacts to the launch bounds and the register
+# cap in ways no single rule satisfies for every variant, so a variant that spills with the
+# default is recompiled with the alternatives and the first clean (else the least spilling)
+# image is kept (and cached): "default" (cuda/fvsrn.cuh's width rule), "flip" (the other launch
+# bounds), "maxreg" (default plus -maxrregcount=255).
+REG_CHOICES = ("default", "flip", "maxreg")
+
+
+def _options(v: KernelVariant, arch: str, choice: str = "default") -> list[str]:
     opts = [f"-arch={arch}", "-std=c++17", "--ptxas-options=-v", f"-I{CUDA_DIR}"]
-    return opts + [f"-D{k}={val}" for k, val in v.defines().items()]
+    defines = v.defines()
+    if choice == "flip":
+        if "NV_WIDE" in defines:
+            del defines["NV_WIDE"]
+        else:
+            defines["NV_WIDE"] = 1
+    if choice == "maxreg":
+        opts.append("-maxrregcount=255")
+    return opts + [f"-D{k}={val}" for k, val in defines.items()]
 
 
 def _cache_key(v: KernelVariant, arch: str, sources: dict[str, bytes]) -> str:
     h = hashlib.sha256()
     for name, data in sources.items():
         h.update(name.encode() + b"\0" + hashlib.sha256(data).digest())
-    h.update(json.dumps({"opts": _options(v, arch), "nvrtc": nvrtc_version(), "entry": _ENTRY[v.kernel]}).encode())
+    h.update(json.dumps({"opts": [_options(v, arch, c) for c in REG_CHOICES], "nvrtc": nvrtc_version(),
+                         "entry": _ENTRY[v.kernel]}).encode())
     return h.hexdigest()[:40]
 
 
@@ -317,6 +334,29 @@ def _parse_log(log: str) -> dict:
             "static_smem": grab(r"(\d+) bytes smem")}
 
 
+def _nvrtc_compile(nv, v: KernelVariant, arch: str, sources: dict[str, bytes], choice: str) -> tuple[bytes, str, str]:
+    src = sources[_SOURCE[v.kernel]]
+    err, prog = nv.nvrtcCreateProgram(src, _SOURCE[v.kernel].encode(), 0, [], [])
+    opts = [o.encode() for o in _options(v, arch, choice)]
+    try:
+        (res,) = nv.nvrtcCompileProgram(prog, len(opts), opts)
+        _, n = nv.nvrtcGetProgramLogSize(prog)
+        buf = b" " * n
+        nv.nvrtcGetProgramLog(prog, buf)
+        log = buf.rstrip(b"\0 ").decode(errors="replace")
+        if res != nv.nvrtcResult.NVRTC_SUCCESS:
+            raise CudaCompileError(f"NVRTC failed to compile {v.name} for {arch}", log)
+        _, n = nv.nvrtcGetCUBINSize(prog)
+        cubin = b" " * n
+        nv.nvrtcGetCUBIN(prog, cubin)
+        _, n = nv.nvrtcGetPTXSize(prog)
+        ptxb = b" " * n
+        nv.nvrtcGetPTX(prog, ptxb)
+        return cubin, ptxb.rstrip(b"\0").decode(), log
+    finally:
+        nv.nvrtcDestroyProgram(prog)
+
+
 def compile_variant(v: KernelVariant, arch: str, use_cache: bool = True) -> CompiledKernel:
     """Compile (or load from the cache) one variant for `arch` (e.g. "sm_90"); needs no GPU."""
     nv = _nvrtc()
@@ -336,26 +376,16 @@ def compile_variant(v: KernelVariant, arch: str, use_cache: bool = True) -> Comp
         except (OSError, ValueError, KeyError):
             pass  # a damaged entry is recompiled and overwritten
     start = _time.perf_counter()
-    src = sources[_SOURCE[v.kernel]]
-    err, prog = nv.nvrtcCreateProgram(src, _SOURCE[v.kernel].encode(), 0, [], [])
-    opts = [o.encode() for o in _options(v, arch)]
-    try:
-        (res,) = nv.nvrtcCompileProgram(prog, len(opts), opts)
-        _, n = nv.nvrtcGetProgramLogSize(prog)
-        buf = b" " * n
-        nv.nvrtcGetProgramLog(prog, buf)
-        log = buf.rstrip(b"\0 ").decode(errors="replace")
-        if res != nv.nvrtcResult.NVRTC_SUCCESS:
-            raise CudaCompileError(f"NVRTC failed to compile {v.name} for {arch}", log)
-        _, n = nv.nvrtcGetCUBINSize(prog)
-        cubin = b" " * n
-        nv.nvrtcGetCUBIN(prog, cubin)
-        _, n = nv.nvrtcGetPTXSize(prog)
-        ptxb = b" " * n
-        nv.nvrtcGetPTX(prog, ptxb)
-        ptx = ptxb.rstrip(b"\0").decode()
-    finally:
-        nv.nvrtcDestroyProgram(prog)
+    best = None
+    for choice in REG_CHOICES:
+        cubin, ptx, log = _nvrtc_compile(nv, v, arch, sources, choice)
+        info = _parse_log(log)
+        cost = info["spill_stores"] + info["spill_loads"] + info["stack_bytes"]
+        if best is None or cost < best[0]:
+            best = (cost, cubin, ptx, log)
+        if cost == 0:
+            break
+    _, cubin, ptx, log = best
     seconds = _time.perf_counter() - start
     _check_mirrors(v, ptx)
     if use_cache:
