@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from baselines import BASELINES, BudgetUnreachable, psnr
+from neuvol.core.errors import NeuvolError
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = REPO / ".." / "shared" / "data" / "volumes"
@@ -153,6 +154,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--baselines-only", action="store_true", help="skip fV-SRN")
     parser.add_argument("--methods", nargs="+", choices=[FVSRN, *BASELINES],
                         help="subset of methods (default: all)")
+    parser.add_argument("--previous", type=Path,
+                        help="results.json of an earlier run: its rows are kept and not run again")
     args = parser.parse_args(argv)
 
     methods = args.methods or [FVSRN, *BASELINES]
@@ -160,7 +163,8 @@ def main(argv: list[str] | None = None) -> None:
         methods = [m for m in methods if m != FVSRN]
     args.out.mkdir(parents=True, exist_ok=True)
 
-    rows: list[dict] = []
+    rows: list[dict] = json.loads(args.previous.read_text()) if args.previous else []
+    done = {(r["volume"], r["target_ratio"], r["method"]) for r in rows}
     for name in args.volumes:
         volume = load_volume(find_volume(args.data, name))
         data = volume.data
@@ -170,7 +174,7 @@ def main(argv: list[str] | None = None) -> None:
                 row = {"volume": name, "shape_zyx": list(data.shape), "dtype": str(data.dtype),
                        "source_bytes": int(volume.nbytes), "target_ratio": ratio,
                        "target_bytes": target, "method": method}
-                if method != FVSRN and ratio > BASELINES[method].max_ratio:
+                if method != FVSRN and ratio > BASELINES[method].max_ratio or (name, ratio, method) in done:
                     continue
                 try:
                     if method == FVSRN:
@@ -178,16 +182,17 @@ def main(argv: list[str] | None = None) -> None:
                     else:
                         row.update(run_baseline(method, data, target))
                     row["ratio"] = volume.nbytes / row["nbytes"]
-                except BudgetUnreachable as exc:
+                except (BudgetUnreachable, NeuvolError) as exc:
                     row.update(nbytes=None, detail=f"unreachable: {exc}")
                 rows.append(row)
                 print(markdown_table([row]).splitlines()[-1], flush=True)
+                # after every run, so an interrupted benchmark keeps what it measured
+                write_atomic(args.out / "results.json", (json.dumps(rows, indent=1) + "\n").encode())
 
     table = markdown_table(rows)
     print()
     print(table, end="")
     write_atomic(args.out / "results.md", table.encode())
-    write_atomic(args.out / "results.json", (json.dumps(rows, indent=1) + "\n").encode())
     plot(rows, args.out / "results.png")
     print(f"\nwrote {args.out / 'results.md'}, results.json, results.png")
 

@@ -50,8 +50,12 @@ def dilate(v: np.ndarray, op) -> np.ndarray:
     return out
 
 
-def compute_brick_grid(values: np.ndarray, brick: int = DEFAULT_BRICK) -> BrickGrid:
-    """Brick ranges of a normalised (Z, Y, X) field sampled at voxel centres."""
+def compute_brick_grid(values: np.ndarray, brick: int = DEFAULT_BRICK, margin: float = 0.0) -> BrickGrid:
+    """Brick ranges of a normalised (Z, Y, X) field sampled at voxel centres.
+
+    margin widens every range: a trilinear grid never leaves the range of its samples, but a
+    network can overshoot between the voxel centres it was decoded at.
+    """
     v = np.asarray(values, dtype=np.float32)
     # Dilate by one voxel so each brick covers the samples trilinear filtering mixes into it.
     vmin = dilate(v, np.minimum)
@@ -64,6 +68,6 @@ def compute_brick_grid(values: np.ndarray, brick: int = DEFAULT_BRICK) -> BrickG
     lo = vmin.reshape(bz, brick, by, brick, bx, brick).min(axis=(1, 3, 5))
     hi = vmax.reshape(bz, brick, by, brick, bx, brick).max(axis=(1, 3, 5))
     q = np.empty(shape + (2,), dtype=np.uint8)
-    q[..., 0] = np.clip(np.floor(lo * 255.0), 0, 255)
-    q[..., 1] = np.clip(np.ceil(hi * 255.0), 0, 255)
+    q[..., 0] = np.clip(np.floor((lo - margin) * 255.0), 0, 255)
+    q[..., 1] = np.clip(np.ceil((hi + margin) * 255.0), 0, 255)
     return BrickGrid(q, brick)

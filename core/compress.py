@@ -17,6 +17,10 @@ import numpy as np
 
 from .asset import Asset, LatentGrid, load_asset_bytes
 from .bricks import brick_grid_bytes, compute_brick_grid
+
+# How far the network may overshoot its voxel-centre values inside a brick (normalised units);
+# with none, skipping changed bonsai pixels by up to 1e-2.
+NETWORK_BRICK_MARGIN = 4.0 / 255.0
 from .budget import HEADER_RESERVE, choose_brick, fit_latent_res
 from .config import NetworkConfig
 from .errors import NeuvolError
@@ -158,7 +162,7 @@ def compress(volume: Volume, settings: CompressSettings,
     }
     asset = build_asset(result.model, cfg, volume, value_range, header)
     decoded = decode_normalised(asset)
-    asset.bricks = compute_brick_grid(decoded, brick)
+    asset.bricks = compute_brick_grid(decoded, brick, margin=NETWORK_BRICK_MARGIN)
     m = mse(data, decoded) * (value_range[1] - value_range[0]) ** 2
     p = psnr_from_mse(m, value_range[1] - value_range[0])
     err = max_abs_error(data, decoded) * (value_range[1] - value_range[0])
