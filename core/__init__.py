@@ -8,6 +8,9 @@ The Python API in one place::
     save_asset(result.asset, "bonsai.nvol")
     dense = decode(load_asset("bonsai.nvol"), dims=(128, 128, 128))   # source units
     values = Evaluator(result.asset).sample(points)                   # normalised, points in [0,1]^3
+    seq = read_sequence("smoke_####_64x96x64.vdb")                    # time-varying: one asset
+    plume = compress_sequence(seq, CompressSettings(ratio=200, time_limit=900))
+    frame = decode(plume.asset, time=23.5)                            # source frame numbers
 
 Training needs torch; everything else needs numpy (+ numba) only.
 """
@@ -19,14 +22,15 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from .asset import Asset, load_asset, load_asset_bytes, save_asset
-from .compress import CompressResult, CompressSettings, compress
+from .compress import CompressResult, CompressSettings, compress, compress_sequence
 from .config import NetworkConfig
 from .errors import NeuvolError
 from .evaluator import AssetField, Evaluator, decode
 from .volume import Volume
+from .sequence_io import VolumeSequence, read_sequence
 from .volume_io import read_volume, write_volume
 
 __all__ = [
     "Asset", "AssetField", "CompressResult", "CompressSettings", "Evaluator", "NetworkConfig", "NeuvolError",
-    "Volume", "compress", "decode", "load_asset", "load_asset_bytes", "read_volume", "save_asset", "write_volume",
+    "Volume", "VolumeSequence", "compress", "compress_sequence", "decode", "read_sequence", "load_asset", "load_asset_bytes", "read_volume", "save_asset", "write_volume",
 ]

@@ -27,6 +27,7 @@ import numpy as np
 
 from .config import ACTIVATIONS, NetworkConfig
 from .errors import NeuvolError
+from .evaluator import time_weights
 
 CUDA_DIR = Path(__file__).resolve().parent.parent / "cuda"
 GRADIENTS = ("none", "fd", "adjoint")
@@ -616,19 +617,6 @@ class CudaDevice:
 
 # --------------------------------------------------------------------------------------------
 # An asset on the device
-
-
-def time_weights(asset, time: float | None) -> tuple[int, int, float, float]:
-    """(key a, key b, weight of b, normalised time input), as core/evaluator.py computes them."""
-    keys = asset.keyframes
-    if len(keys) == 1 or time is None:
-        return 0, 0, 0.0, 0.0
-    t = float(np.clip(time, keys[0], keys[-1]))
-    b = min(max(int(np.searchsorted(keys, t, side="right")), 1), len(keys) - 1)
-    a = b - 1
-    wb = (t - keys[a]) / (keys[b] - keys[a])
-    tn = (t - keys[0]) / (keys[-1] - keys[0]) if asset.config.time_encoding == "direct" else 0.0
-    return a, b, float(wb), float(tn)
 
 
 class CudaAsset:

@@ -16,6 +16,20 @@ from .errors import NeuvolError
 CHUNK = 16384  # samples per pass: activations of a chunk stay in the L2/L3 cache
 
 
+def time_weights(asset: Asset, time: float | None) -> tuple[int, int, float, float]:
+    """(key a, key b, weight of b, normalised time input) for a time in source frame numbers;
+    the CUDA backend uses the same function."""
+    keys = asset.keyframes
+    if len(keys) == 1 or time is None:
+        return 0, 0, 0.0, 0.0
+    t = float(np.clip(time, keys[0], keys[-1]))
+    b = min(max(int(np.searchsorted(keys, t, side="right")), 1), len(keys) - 1)
+    a = b - 1
+    wb = (t - keys[a]) / (keys[b] - keys[a])
+    tn = (t - keys[0]) / (keys[-1] - keys[0]) if asset.config.time_encoding == "direct" else 0.0
+    return a, b, float(wb), float(tn)
+
+
 class Evaluator:
     """Evaluates an asset's network at arbitrary normalised positions (and times)."""
 
@@ -40,18 +54,6 @@ class Evaluator:
         self._blend_key: tuple | None = None
         self._blend = None
 
-    def _time_weights(self, time: float | None) -> tuple[int, int, float, float]:
-        """(key a, key b, weight of b, normalised time input) for a time in source frame units."""
-        keys = self.asset.keyframes
-        if len(keys) == 1 or time is None:
-            return 0, 0, 0.0, 0.0
-        t = float(np.clip(time, keys[0], keys[-1]))
-        b = min(max(int(np.searchsorted(keys, t, side="right")), 1), len(keys) - 1)
-        a = b - 1
-        wb = (t - keys[a]) / (keys[b] - keys[a])
-        tn = (t - keys[0]) / (keys[-1] - keys[0]) if self.cfg.time_encoding == "direct" else 0.0
-        return a, b, float(wb), float(tn)
-
     def _table(self, a: int, b: int, wb: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(table, scale, offset) at a time: keyframe a's bytes, or a and b blended once per call."""
         if wb in (0.0, 1.0):  # exactly on a keyframe: its own bytes, bit-identical to a single grid
@@ -65,7 +67,7 @@ class Evaluator:
         return self._blend, self._ones, self._zeros
 
     def _inputs(self, u: np.ndarray, time: float | None):
-        a, b, wb, tn = self._time_weights(time)
+        a, b, wb, tn = time_weights(self.asset, time)
         u = np.ascontiguousarray(u, dtype=np.float32).reshape(-1, 3)
         return u, np.float32(tn), self._table(a, b, wb)
 

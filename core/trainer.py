@@ -181,6 +181,9 @@ def train(
     for epoch in range(1, s.epochs + 1):
         if s.sampling == "adaptive" and epoch > 1 and (epoch - 1) % s.resample_every == 0:
             sampler.set_weights(_error_grid(model, vol_dev, cells, gen, device, draw))
+            # Losses under the new distribution are not comparable with earlier ones: pick the
+            # best model among epochs sampled the same way.
+            best_loss = math.inf
         total, total_mse, done = 0.0, 0.0, 0
         model.train()
         for step in range(steps):

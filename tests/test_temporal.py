@@ -7,7 +7,7 @@ import torch
 from neuvol.core.asset import load_asset_bytes
 from neuvol.core.compress import build_asset, keyframe_times, training_frames
 from neuvol.core.config import NetworkConfig
-from neuvol.core.evaluator import Evaluator, decode_normalised
+from neuvol.core.evaluator import Evaluator, decode_normalised, time_weights
 from neuvol.core.model import FVSRN
 from neuvol.core.trainer import FrameTimes, TrainSettings, train
 from neuvol.core.volume import Volume
@@ -96,7 +96,7 @@ def test_trainer_and_evaluator_put_a_time_at_the_same_place(encoding):
     a, w, tn = FrameTimes(times, keys).keys(encoding)
     ev = Evaluator(_asset(FVSRN(cfg, len(keys)), cfg, list(keys)))
     for i, t in enumerate(times):
-        ka, kb, wb, tt = ev._time_weights(t)
+        ka, kb, wb, tt = time_weights(ev.asset, t)
         # the model blends key a and a + 1 with weight w; the evaluator keys a, b with weight wb
         assert (int(a[i]), int(a[i]) + 1) == (ka, kb)
         assert float(w[i]) == pytest.approx(wb, abs=1e-6) and float(tn[i]) == pytest.approx(tt, abs=1e-6)
