@@ -89,6 +89,7 @@ class NEUVOL_OT_render(bpy.types.Operator):
     def execute(self, context):
         from ..core.evaluator import AssetField
         from ..core.render import render
+        from .frames import object_time
 
         obj = active_neural_object(context)
         scene = context.scene
@@ -97,7 +98,7 @@ class NEUVOL_OT_render(bpy.types.Operator):
         wm = context.window_manager
         wm.progress_begin(0, 100)
         try:
-            result = render(AssetField(asset), camera, transfer_function(obj), render_settings(obj),
+            result = render(AssetField(asset, object_time(obj, scene)), camera, transfer_function(obj), render_settings(obj),
                             box_to_world=object_box(obj),
                             progress=lambda _r, fraction: wm.progress_update(int(100 * fraction)) or True)
         finally:

@@ -70,3 +70,30 @@ def test_renders_at_two_frames_differ(blank, moving_blob):
     # the blob moved from x = 0.25 to 0.75 of the box (16 voxels): its image moves sideways
     columns = [(im[..., 3].sum(0) * np.arange(32)).sum() / im[..., 3].sum() for im in images]
     assert abs(columns[1] - columns[0]) > 4
+
+
+def test_render_operator_follows_the_scene_frame(blank, moving_blob):
+    from mathutils import Vector
+
+    assert bpy.ops.neuvol.import_volume(filepath=str(moving_blob)) == {"FINISHED"}
+    obj = bpy.context.active_object
+    obj.neuvol.density_scale = 8.0
+    centre = sum((obj.matrix_world @ Vector(c) for c in obj.bound_box), Vector()) / 8
+    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    blank.scene.collection.objects.link(cam)
+    cam.location = centre + Vector((0.0, -4.0, 0.0))
+    cam.rotation_euler = (centre - cam.location).to_track_quat("-Z", "Y").to_euler()
+    scene = blank.scene
+    scene.camera = cam
+    scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 32, 32, 100
+    columns = []
+    for f in (10, 14):
+        scene.frame_set(f)
+        assert bpy.ops.neuvol.render() == {"FINISHED"}
+        pixels = np.empty(32 * 32 * 4, dtype=np.float32)
+        bpy.data.images["Neural Volume Render"].pixels.foreach_get(pixels)
+        alpha = pixels.reshape(32, 32, 4)[..., 3]
+        assert alpha.max() > 0.05
+        alpha = np.where(alpha > 0.5 * alpha.max(), alpha, 0.0)  # the blob, not the haze around it
+        columns.append((alpha.sum(0) * np.arange(32)).sum() / alpha.sum())
+    assert abs(columns[1] - columns[0]) > 2  # the blob moved along x between the two frames
