@@ -7,7 +7,6 @@ for a sequence at every source frame, trained or not, pooled over frames (mean M
 from __future__ import annotations
 
 import hashlib
-import time
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
@@ -135,10 +134,32 @@ def build_asset(model, cfg: NetworkConfig, volume: Volume, value_range, header: 
     return asset
 
 
+def _train_settings(settings: CompressSettings):
+    from .trainer import TrainSettings  # torch is imported only when training
+
+    epochs = settings.epochs or (10**9 if settings.time_limit else 200)
+    return TrainSettings(epochs=epochs, time_limit=settings.time_limit, lr=settings.lr,
+                         loss=settings.loss, batch_size=settings.batch_size, sampling=settings.sampling,
+                         seed=settings.seed, device=settings.device, threads=settings.threads)
+
+
+def _seal(asset: Asset, quality: dict, source_bytes: int, limit: int | None) -> tuple[Asset, bytes]:
+    """Record the measured quality and the final ratio in the header, check the budget, and
+    return the asset as it reads back from its bytes (what every caller then saves)."""
+    asset.header["quality"] = dict(quality)
+    blob = asset.to_bytes()
+    asset.header["quality"]["ratio"] = round(source_bytes / len(blob), 3)
+    blob = asset.to_bytes()
+    if limit is not None and len(blob) > limit:
+        raise NeuvolError(f"internal budget error: asset is {len(blob)} bytes, over the {limit} byte target "
+                          f"(header reserve {HEADER_RESERVE})")
+    return load_asset_bytes(blob), blob
+
+
 def compress(volume: Volume, settings: CompressSettings,
              progress: Callable | None = None, should_stop: Callable[[], bool] | None = None) -> CompressResult:
     """Compress one volume into an asset that fits the size target."""
-    from .trainer import TrainSettings, train  # torch is imported only when training
+    from .trainer import train  # torch is imported only when training
 
     data, value_range = normalise(volume)
     limit = target_bytes(settings, volume.nbytes)
@@ -146,11 +167,7 @@ def compress(volume: Volume, settings: CompressSettings,
     brick = choose_brick(volume.dims, limit)
     if limit is not None:
         cfg = fit_latent_res(cfg, volume.dims, limit, brick, source=volume.source)
-    epochs = settings.epochs or (10**9 if settings.time_limit else 200)
-    ts = TrainSettings(epochs=epochs, time_limit=settings.time_limit, lr=settings.lr,
-                       loss=settings.loss, batch_size=settings.batch_size, sampling=settings.sampling,
-                       seed=settings.seed, device=settings.device, threads=settings.threads)
-    t0 = time.perf_counter()
+    ts = _train_settings(settings)
     result = train(data, cfg, ts, progress=progress, should_stop=should_stop)
     header = {
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -166,14 +183,7 @@ def compress(volume: Volume, settings: CompressSettings,
     m = mse(data, decoded) * (value_range[1] - value_range[0]) ** 2
     p = psnr_from_mse(m, value_range[1] - value_range[0])
     err = max_abs_error(data, decoded) * (value_range[1] - value_range[0])
-    asset.header["quality"] = {"psnr_db": round(p, 3), "max_abs_error": err}
-    blob = asset.to_bytes()
-    asset.header["quality"]["ratio"] = round(volume.nbytes / len(blob), 3)
-    blob = asset.to_bytes()
-    if limit is not None and len(blob) > limit:
-        raise NeuvolError(f"internal budget error: asset is {len(blob)} bytes, over the {limit} byte target "
-                          f"(header reserve {HEADER_RESERVE})")
-    asset = load_asset_bytes(blob)
+    asset, blob = _seal(asset, {"psnr_db": round(p, 3), "max_abs_error": err}, volume.nbytes, limit)
     return CompressResult(asset, blob, p, err, volume.nbytes / len(blob), volume.nbytes,
                           result.seconds, result.epochs, result.stopped)
 
@@ -206,7 +216,7 @@ def compress_sequence(seq, settings: CompressSettings, progress: Callable | None
                       should_stop: Callable[[], bool] | None = None) -> CompressResult:
     """Compress a VolumeSequence (core/sequence_io.py) into one asset with a latent grid per
     keyframe; the size target covers all source frames' voxel bytes."""
-    from .trainer import FrameTimes, TrainSettings, train
+    from .trainer import FrameTimes, train
 
     frames = list(seq.frames)
     if len(frames) < 2:
@@ -233,11 +243,7 @@ def compress_sequence(seq, settings: CompressSettings, progress: Callable | None
                               f"and this network; lower --ratio, raise --keyframe-every or use a smaller network") from None
     scale = np.float32(hi - lo)
     stack = (seq.data[trained].astype(np.float32) - np.float32(lo)) / scale
-    epochs = settings.epochs or (10**9 if settings.time_limit else 200)
-    ts = TrainSettings(epochs=epochs, time_limit=settings.time_limit, lr=settings.lr,
-                       loss=settings.loss, batch_size=settings.batch_size, sampling=settings.sampling,
-                       seed=settings.seed, device=settings.device, threads=settings.threads)
-    t0 = time.perf_counter()
+    ts = _train_settings(settings)
     times = FrameTimes(tuple(float(frames[i]) for i in trained), tuple(keys))
     result = train(stack, cfg, ts, progress=progress, should_stop=should_stop, times=times)
     del stack
@@ -264,14 +270,8 @@ def compress_sequence(seq, settings: CompressSettings, progress: Callable | None
         per_frame.append({"frame": n, "psnr_db": round(psnr_from_mse(m * (hi - lo) ** 2, hi - lo), 3),
                           "trained": i in trained_set})
     p = psnr_from_mse(total / len(frames) * (hi - lo) ** 2, hi - lo)
-    asset.header["quality"] = {"psnr_db": round(p, 3), "max_abs_error": err * (hi - lo),
-                               "frame_psnr_db": [round(f["psnr_db"], 2) for f in per_frame]}
-    blob = asset.to_bytes()
-    asset.header["quality"]["ratio"] = round(seq.nbytes / len(blob), 3)
-    blob = asset.to_bytes()
-    if limit is not None and len(blob) > limit:
-        raise NeuvolError(f"internal budget error: sequence asset is {len(blob)} bytes, over the {limit} "
-                          f"byte target")
-    asset = load_asset_bytes(blob)
+    quality = {"psnr_db": round(p, 3), "max_abs_error": err * (hi - lo),
+               "frame_psnr_db": [round(f["psnr_db"], 2) for f in per_frame]}
+    asset, blob = _seal(asset, quality, seq.nbytes, limit)
     return CompressResult(asset, blob, p, err * (hi - lo), seq.nbytes / len(blob), seq.nbytes,
-                          time.perf_counter() - t0, result.epochs, result.stopped, per_frame)
+                          result.seconds, result.epochs, result.stopped, per_frame)
