@@ -12,7 +12,7 @@ from pathlib import Path
 import bpy
 
 from .objects import active_neural_object
-from .package import ROOT_DIR
+from .package import ROOT_DIR, ROOT_PACKAGE
 from .preferences import TORCH_HINT, training_python
 from .reporting import reports_errors
 from .storage import asset_file, default_asset_path, forget_cached, sync_embedding
@@ -49,7 +49,7 @@ def start_job(obj, ratio: float, time_limit: float, device: str, max_bytes: int)
     output = str(asset_file(obj))
     args = training_args(obj, output, ratio, time_limit, device, max_bytes)
     Path(output).parent.mkdir(parents=True, exist_ok=True)
-    job = TrainingJob(cli_command(python, ROOT_DIR, args), env=dict(os.environ)).start()
+    job = TrainingJob(cli_command(python, ROOT_DIR, args, ROOT_PACKAGE), env=dict(os.environ)).start()
     JOBS[obj.name] = job
     s = obj.neuvol
     s.training, s.progress, s.status = True, 0.0, "starting"

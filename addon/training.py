@@ -20,22 +20,33 @@ from pathlib import Path
 
 # Runs the CLI with the package name `neuvol` bound to the extension's own directory, whatever
 # that directory is called and whatever package name Blender gave it (`bl_ext.<repo>.neuvol`).
+# The subprocess imports the package under the SAME dotted name it has in Blender
+# (bl_ext.<repo>.neuvol): numba's on-disk kernel cache next to the sources pickles references
+# to that module name, so a process that imported it as plain `neuvol` failed to load a cache
+# Blender had written ("No module named 'bl_ext'") — and shares it correctly this way.
 BOOTSTRAP = (
-    "import importlib.util, runpy, sys\n"
-    "root = sys.argv[1]\n"
-    "spec = importlib.util.spec_from_file_location('neuvol', root + '/__init__.py',"
+    "import importlib.util, runpy, sys, types\n"
+    "root, name = sys.argv[1], sys.argv[2]\n"
+    "parts = name.split('.')\n"
+    "for i in range(1, len(parts)):\n"
+    "    parent = '.'.join(parts[:i])\n"
+    "    if parent not in sys.modules:\n"
+    "        pkg = types.ModuleType(parent)\n"
+    "        pkg.__path__ = []\n"
+    "        sys.modules[parent] = pkg\n"
+    "spec = importlib.util.spec_from_file_location(name, root + '/__init__.py',"
     " submodule_search_locations=[root])\n"
     "module = importlib.util.module_from_spec(spec)\n"
-    "sys.modules['neuvol'] = module\n"
+    "sys.modules[name] = module\n"
     "spec.loader.exec_module(module)\n"
-    "sys.argv = ['neuvol'] + sys.argv[2:]\n"
-    "runpy.run_module('neuvol.core.cli', run_name='__main__', alter_sys=True)\n"
+    "sys.argv = ['neuvol'] + sys.argv[3:]\n"
+    "runpy.run_module(name + '.core.cli', run_name='__main__', alter_sys=True)\n"
 )
 
 
-def cli_command(python: str, root: str | os.PathLike, args: list[str]) -> list[str]:
-    """argv that runs `neuvol.core.cli ARGS` from the package at `root` in `python`."""
-    return [python, "-c", BOOTSTRAP, str(Path(root).resolve()), *args]
+def cli_command(python: str, root: str | os.PathLike, args: list[str], package: str = "neuvol") -> list[str]:
+    """argv that runs `<package>.core.cli ARGS` from the package directory `root` in `python`."""
+    return [python, "-c", BOOTSTRAP, str(Path(root).resolve()), package, *args]
 
 
 def compress_args(source: str, output: str, ratio: float, time_limit: float, device: str,

@@ -79,8 +79,10 @@ def test_a_crash_without_done_is_an_error_with_its_status():
         job.wait(interval=0.01)
 
 
-def test_bootstrap_binds_neuvol_to_any_directory(tmp_path):
-    """Inside Blender the package is bl_ext.<repo>.neuvol in a folder maybe not named neuvol."""
+@pytest.mark.parametrize("package", ["neuvol", "bl_ext.user_default.neuvol"])
+def test_bootstrap_binds_the_package_name_to_any_directory(tmp_path, package):
+    """Inside Blender the package is bl_ext.<repo>.neuvol in a folder maybe not named neuvol; the
+    subprocess must use the same name (numba's kernel cache refers to it)."""
     root = tmp_path / "not_named_neuvol"
     (root / "core").mkdir(parents=True)
     (root / "__init__.py").write_text("")
@@ -88,9 +90,9 @@ def test_bootstrap_binds_neuvol_to_any_directory(tmp_path):
     (root / "core" / "cli.py").write_text(
         "import json, sys\nfrom . import __name__ as pkg\n"
         "print(json.dumps({'event': 'done', 'package': pkg, 'file': __file__, 'argv': sys.argv[1:]}))\n")
-    out = subprocess.run(cli_command(sys.executable, root, ["compress", "x.raw"]), capture_output=True,
+    out = subprocess.run(cli_command(sys.executable, root, ["compress", "x.raw"], package), capture_output=True,
                          text=True, check=True).stdout
     event = json.loads(out)
-    assert event["package"] == "neuvol.core"
+    assert event["package"] == f"{package}.core"
     assert event["file"] == str(root / "core" / "cli.py")
     assert event["argv"] == ["compress", "x.raw"]
