@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -112,6 +113,8 @@ def add_commands(subparsers) -> None:
     p.add_argument("-o", "--output", required=True, help="image to write (.exr with depth, or .png)")
     p.add_argument("--camera", default="orbit", help="'orbit' or a JSON file with view/projection matrices")
     p.add_argument("--yaw", type=float, default=30.0, help="orbit azimuth in degrees")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
+                   help="auto: the CUDA ray marcher for assets when a GPU is present, else the CPU")
     _add_render_options(p)
     p.set_defaults(func=cmd_render)
 
@@ -121,6 +124,29 @@ def add_commands(subparsers) -> None:
     p.add_argument("--views", type=int, default=8, help="orbit views evenly spaced in yaw")
     _add_render_options(p)
     p.set_defaults(func=cmd_compare_render, width=256, height=256)
+
+
+def renderer_for(path: str, device: str, time: float | None):
+    """The render function for INPUT: the fused CUDA marcher for an asset when --device asks for
+    it (or auto and a GPU is there), else the CPU renderer, with a one-line notice why."""
+    if device == "cpu" or Path(path).suffix.lower() != ".nvol":
+        return render
+    from .cuda_backend import CudaCompileError, CudaRenderer, cuda_status
+
+    ok, why = cuda_status()
+    if not ok:
+        if device == "cuda":
+            raise NeuvolError(f"--device cuda: {why}")
+        print(f"neuvol: rendering on the CPU ({why})", file=sys.stderr)
+        return render
+    from .asset import load_asset
+
+    try:
+        gpu = CudaRenderer(load_asset(path))
+    except CudaCompileError as e:
+        print(f"neuvol: CUDA kernel did not compile, rendering on the CPU:\n{e.log}", file=sys.stderr)
+        return render
+    return lambda field, camera, tf, settings, box: gpu.render(camera, tf, settings, box, time)
 
 
 def _check_size(args) -> None:
@@ -139,7 +165,7 @@ def cmd_render(args) -> int:
         camera = orbit_camera(args, box, args.yaw)
     else:
         camera = camera_from_file(args.camera, args.width, args.height)
-    result = render(field, camera, tf, settings_from(args), box)
+    result = renderer_for(args.input, args.device, args.time)(field, camera, tf, settings_from(args), box)
     save_image(out, result.rgba, result.depth)
     report = {"output": str(out), "width": camera.width, "height": camera.height,
               "seconds": round(result.seconds, 4), "samples": result.samples,

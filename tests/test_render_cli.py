@@ -89,3 +89,20 @@ def test_render_volume_and_compare_with_itself(tmp_path, capsys):
                 "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert len(summary["views"]) == 2 and summary["min_ssim"] == pytest.approx(1.0)
+
+
+def test_device_choice_falls_back_to_the_cpu_with_a_reason(tmp_path, capsys, monkeypatch):
+    """Without a usable GPU: auto renders on the CPU and says why; --device cuda is a user error."""
+    import neuvol.core.cuda_backend as cb
+
+    monkeypatch.setattr(cb, "cuda_status", lambda: (False, "no NVIDIA driver: libcuda.so not found"))
+    asset = random_asset(tmp_path / "a.nvol")
+    out = tmp_path / "a.png"
+    assert run(["render", str(asset), "-o", str(out), "--width", "8", "--height", "8"]) == 0
+    assert "rendering on the CPU (no NVIDIA driver: libcuda.so not found)" in capsys.readouterr().err
+    assert out.exists()
+    with pytest.raises(NeuvolError, match="--device cuda: no NVIDIA driver"):
+        run(["render", str(asset), "-o", str(tmp_path / "b.png"), "--device", "cuda"])
+    assert run(["render", str(asset), "-o", str(tmp_path / "c.png"), "--device", "cpu", "--width", "8",
+                "--height", "8"]) == 0
+    assert "rendering on the CPU" not in capsys.readouterr().err
