@@ -34,8 +34,9 @@ class NEUVOL_PT_main(bpy.types.Panel):
         row.prop(s, "source_dtype", text="")
 
 
-class NEUVOL_PT_compress(bpy.types.Panel):
-    bl_label = "Compress"
+class _NeuralSubPanel:
+    """Sidebar sub-panels of "Neural Volume", shown while a neural-volume object is active."""
+
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "Neural Volume"
@@ -44,6 +45,10 @@ class NEUVOL_PT_compress(bpy.types.Panel):
     @classmethod
     def poll(cls, context):
         return active_neural_object(context) is not None
+
+
+class NEUVOL_PT_compress(_NeuralSubPanel, bpy.types.Panel):
+    bl_label = "Compress"
 
     def draw(self, context):
         layout = self.layout
@@ -75,16 +80,8 @@ class NEUVOL_PT_compress(bpy.types.Panel):
             row.label(text=f"{len(data) / 1024:.1f} KiB embedded")
 
 
-class NEUVOL_PT_look(bpy.types.Panel):
+class NEUVOL_PT_look(_NeuralSubPanel, bpy.types.Panel):
     bl_label = "Look"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "Neural Volume"
-    bl_parent_id = "NEUVOL_PT_main"
-
-    @classmethod
-    def poll(cls, context):
-        return active_neural_object(context) is not None
 
     def draw(self, context):
         layout = self.layout
@@ -103,16 +100,8 @@ class NEUVOL_PT_look(bpy.types.Panel):
             col.prop(s, "shading")
 
 
-class NEUVOL_PT_output(bpy.types.Panel):
+class NEUVOL_PT_output(_NeuralSubPanel, bpy.types.Panel):
     bl_label = "Render & Decode"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "Neural Volume"
-    bl_parent_id = "NEUVOL_PT_main"
-
-    @classmethod
-    def poll(cls, context):
-        return active_neural_object(context) is not None
 
     def draw(self, context):
         layout = self.layout
