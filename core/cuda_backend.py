@@ -40,7 +40,7 @@ CHECK_LATENT = 16
 DEFAULT_ARCHS = ("sm_80", "sm_90")
 WARPS = 4            # warps per block, fewer where shared memory demands it
 SMEM_BUDGET = 160 * 1024  # per block: under the opt-in limit of sm_80 (163 KB) and sm_90 (227 KB)
-RAY_BYTES = 64       # per-thread ray slot of the render kernel (cuda/render.cu:Ray)
+RAY_BYTES = 96       # per-thread ray slot of the render kernel (cuda/render.cu:Ray)
 _ENTRY = {"sample": "fvsrn_sample", "render": "fvsrn_render"}
 _SOURCE = {"sample": "sample.cu", "render": "render.cu"}
 

@@ -48,15 +48,18 @@ __device__ __forceinline__ float fmul(float a, float b) { return __fmul_rn(a, b)
 __device__ __forceinline__ float fadd(float a, float b) { return __fadd_rn(a, b); }
 __device__ __forceinline__ float fsub(float a, float b) { return __fsub_rn(a, b); }
 
-// Kept in shared memory (one slot per thread after the network's area, RAY_BYTES each): read
-// back after every network evaluation instead of occupying registers across it, which is what
+// Kept in shared memory (one slot per thread after the network's area, RAY_BYTES each), with the
+// DVR accumulators: read back after every network evaluation instead of occupying registers across it, which is what
 // lets the widest networks march with gradients without spilling.
 struct Ray {
   float o[3], d[3], inv[3], dw[3];  // normalised origin / direction, 1/d, world direction
   float t0, t1, dt;
   int hit;
+  float rgba[4];                    // DVR: the colour and opacity accumulated so far
+  float depth;                      // DVR: view depth where the opacity passed the threshold
+  float pad[3];
 };
-static_assert(sizeof(Ray) == 64, "core/cuda_backend.py:RAY_BYTES");
+static_assert(sizeof(Ray) == 96, "core/cuda_backend.py:RAY_BYTES");
 
 // docs/rendering.md §2-3, in float64 like core/render.py:_tile_rays.
 __device__ Ray make_ray(const RenderParams& p, int col, int row) {
@@ -221,7 +224,8 @@ extern "C" __global__ void NV_BOUNDS fvsrn_render(const RenderParams p) {
   const float3 dummy = make_float3(0.5f, 0.5f, 0.5f);
 
   if constexpr (NV_MODE == 0) {
-    float cr = 0.f, cg = 0.f, cb = 0.f, acc = 0.f;
+    for (int i = 0; i < 4; ++i) r.rgba[i] = 0.f;
+    r.depth = 1.0f / 0.0f;
     while (__any_sync(FULL, active)) {
       float t = 0.f;
       if (active) {
@@ -230,37 +234,39 @@ extern "C" __global__ void NV_BOUNDS fvsrn_render(const RenderParams p) {
         if (!(t < r.t1)) active = false;
       }
       const float3 u = active ? at(r, t) : dummy;
-      const float v = density(w, p, u);
-      float4 c = make_float4(0.f, 0.f, 0.f, 0.f);
-      float a_ref = 0.f;
-      if (active) {
-        c = tf_lookup(p, v);
-        a_ref = fminf(fmul(c.w, p.alpha_scale), 1.f);
-      }
+      float v = density(w, p, u);
+      bool shaded = false;
+      float3 g = make_float3(0.f, 0.f, 0.f);
       if constexpr (nv::GRAD != 0) {
-        const bool need = active && p.shading && a_ref > 0.f;
+        const bool need = active && p.shading && fminf(fmul(tf_lookup(p, v).w, p.alpha_scale), 1.f) > 0.f;
         if (__any_sync(FULL, need)) {
-          float3 g;
           density_grad(w, p, need ? u : dummy, g);
-          if (need) {
+          shaded = need;
+        }
+        // Only v and t cross the gradient's network evaluation: the colour and the position are
+        // recomputed from them below, which keeps the widest adjoint networks from spilling.
+        asm volatile("" : "+f"(v), "+f"(t));
+      }
+      if (active) {
+        float4 c = tf_lookup(p, v);
+        const float a_ref = fminf(fmul(c.w, p.alpha_scale), 1.f);
+        if (a_ref > 0.f) {
+          if (shaded) {
             const float3 s = shade(p, make_float3(c.x, c.y, c.z), g, r);
             c.x = s.x; c.y = s.y; c.z = s.z;
           }
-        }
-      }
-      if (active) {
-        if (a_ref > 0.f) {
           const float alpha = correct_opacity(a_ref, p.step);
-          const float wgt = (1.f - acc) * alpha;
-          cr += wgt * c.x; cg += wgt * c.y; cb += wgt * c.z;
-          acc += wgt;
-          if (acc >= p.depth_threshold && isinf(dep)) dep = view_depth(p, u);
+          const float wgt = (1.f - r.rgba[3]) * alpha;
+          r.rgba[0] += wgt * c.x; r.rgba[1] += wgt * c.y; r.rgba[2] += wgt * c.z;
+          r.rgba[3] += wgt;
+          if (r.rgba[3] >= p.depth_threshold && isinf(r.depth)) r.depth = view_depth(p, at(r, t));
         }
         ++k;
-        if (acc >= p.early_termination) active = false;
+        if (r.rgba[3] >= p.early_termination) active = false;
       }
     }
-    out = make_float4(cr, cg, cb, acc);
+    out = make_float4(r.rgba[0], r.rgba[1], r.rgba[2], r.rgba[3]);
+    dep = r.depth;
   } else {
     // ISO: first lattice sample with v >= iso, then bisection and shading (warp-collective).
     bool hit = false;
