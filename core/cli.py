@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .backend import DEVICE_HELP, DEVICES
 from .errors import NeuvolError
 
 DTYPE_CHOICES = ("uint8", "uint16", "int16", "float32", "float64")
@@ -231,6 +232,13 @@ def _decode_outputs(args, asset, out: Path) -> list[tuple[Path, float | None]]:
     return [(p.path(n), float(n)) for n in frames]
 
 
+def _sampler(asset, device: str):
+    """The point sampler for --device, telling on stderr when it is not the one asked for."""
+    from .backend import PointSampler
+
+    return PointSampler(asset, device, notify=lambda m: print(f"neuvol: {m}", file=sys.stderr))
+
+
 def cmd_decode(args) -> int:
     from .asset import load_asset
     from .evaluator import decode
@@ -252,8 +260,9 @@ def cmd_decode(args) -> int:
     u_from_index = np.eye(4)
     u_from_index[:3, :3] = np.diag(1.0 / np.array(dims, dtype=np.float64))
     u_from_index[:3, 3] = 0.5 / np.array(dims, dtype=np.float64)
+    sampler = _sampler(asset, args.device)
     for path, time in outputs:
-        data = decode(asset, dims, time)
+        data = decode(asset, dims, time, sampler)
         if np.issubdtype(np.dtype(dtype), np.integer):
             info = np.iinfo(dtype)
             data = np.clip(np.rint(data), info.min, info.max)
@@ -290,7 +299,7 @@ def cmd_evaluate(args) -> int:
         raise NeuvolError(f"{args.reference}: dims {volume.dims} differ from the asset's {tuple(asset.dims)}")
     ref = volume.data.astype(np.float32)
     lo, hi = float(ref.min()), float(ref.max())
-    decoded = decode(asset, time=args.time)
+    decoded = decode(asset, time=args.time, sampler=_sampler(asset, args.device))
     size = Path(args.asset).stat().st_size
     s = _asset_summary(args.asset, asset)
     record = {
@@ -322,9 +331,10 @@ def _evaluate_sequence(args, asset) -> int:
     rng = hi - lo
     trained = set((asset.header.get("sequence") or {}).get("trained", []))
     frames, total, worst = [], 0.0, 0.0
+    sampler = _sampler(asset, args.device)
     for i, n in enumerate(seq.frames):
         ref = seq.data[i].astype(np.float32)
-        decoded = decode(asset, time=float(n))
+        decoded = decode(asset, time=float(n), sampler=sampler)
         m = mse(ref, decoded)
         e = max_abs_error(ref, decoded)
         total += m
@@ -405,12 +415,14 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--time", type=float, help="sequence assets: source frame number, fractions in between")
     d.add_argument("--frames", metavar="A-B[:STEP]",
                    help="sequence assets: frames to write to an output pattern like out_####.vdb (default: all)")
+    d.add_argument("--device", choices=DEVICES, default="auto", help=DEVICE_HELP)
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_decode)
 
     e = sub.add_parser("evaluate", help="PSNR and max error of an asset against the original volume or sequence")
     e.add_argument("asset")
     e.add_argument("reference")
+    e.add_argument("--device", choices=DEVICES, default="auto", help=DEVICE_HELP)
     e.add_argument("--json", action="store_true")
     e.add_argument("--time", type=float, help="sequence asset against one frame file: its source frame number")
     _sequence_args(e)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .backend import DEVICE_HELP, DEVICES
 from .camera import Camera
 from .errors import NeuvolError
 from .field import GRADIENT_METHODS, GridField
@@ -113,8 +114,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("-o", "--output", required=True, help="image to write (.exr with depth, or .png)")
     p.add_argument("--camera", default="orbit", help="'orbit' or a JSON file with view/projection matrices")
     p.add_argument("--yaw", type=float, default=30.0, help="orbit azimuth in degrees")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
-                   help="auto: the CUDA ray marcher for assets when a GPU is present, else the CPU")
+    p.add_argument("--device", choices=DEVICES, default="auto", help=DEVICE_HELP)
     _add_render_options(p)
     p.set_defaults(func=cmd_render)
 
@@ -127,26 +127,17 @@ def add_commands(subparsers) -> None:
 
 
 def renderer_for(path: str, device: str, time: float | None):
-    """The render function for INPUT: the fused CUDA marcher for an asset when --device asks for
-    it (or auto and a GPU is there), else the CPU renderer, with a one-line notice why."""
-    if device == "cpu" or Path(path).suffix.lower() != ".nvol":
-        return render
-    from .cuda_backend import CudaCompileError, CudaRenderer, cuda_status
-
-    ok, why = cuda_status()
-    if not ok:
-        if device == "cuda":
-            raise NeuvolError(f"--device cuda: {why}")
-        print(f"neuvol: rendering on the CPU ({why})", file=sys.stderr)
+    """The render function for INPUT: core/backend.AssetRenderer for an asset (the fused CUDA
+    marcher, or the CPU with a one-line notice why), the CPU renderer for a plain volume."""
+    if Path(path).suffix.lower() != ".nvol":
         return render
     from .asset import load_asset
+    from .backend import AssetRenderer
 
-    try:
-        gpu = CudaRenderer(load_asset(path))
-    except CudaCompileError as e:
-        print(f"neuvol: CUDA kernel did not compile, rendering on the CPU:\n{e.log}", file=sys.stderr)
+    r = AssetRenderer(load_asset(path), device, notify=lambda m: print(f"neuvol: {m}", file=sys.stderr))
+    if r.gpu is None:
         return render
-    return lambda field, camera, tf, settings, box: gpu.render(camera, tf, settings, box, time)
+    return lambda field, camera, tf, settings, box: r.render(camera, tf, settings, box, time)
 
 
 def _check_size(args) -> None:

@@ -134,12 +134,15 @@ def voxel_centres(dims: tuple[int, int, int], z_slice: slice | None = None) -> n
     return grid.reshape(-1, 3)
 
 
-def decode_normalised(asset: Asset, dims: tuple[int, int, int] | None = None, time: float | None = None) -> np.ndarray:
-    """float32 (Z, Y, X) normalised [0, 1] field at voxel centres of `dims` (default: source dims)."""
+def decode_normalised(asset: Asset, dims: tuple[int, int, int] | None = None, time: float | None = None,
+                      sampler=None) -> np.ndarray:
+    """float32 (Z, Y, X) normalised [0, 1] field at voxel centres of `dims` (default: source dims).
+    `sampler` (anything with `sample(u, time)`, e.g. core/backend.PointSampler) replaces the CPU
+    evaluator; pass one when decoding many frames so it is built once."""
     dims = tuple(int(d) for d in (dims or asset.dims))
     if len(dims) != 3 or min(dims) < 1 or np.prod(dims, dtype=np.int64) > 2**31:
         raise NeuvolError(f"decode resolution {dims} is not a valid (X, Y, Z) size")
-    ev = Evaluator(asset)
+    ev = sampler if sampler is not None else Evaluator(asset)
     x, y, z = dims
     out = np.empty((z, y, x), dtype=np.float32)
     per = max(1, (1 << 21) // (x * y))  # slabs of ~2M samples bound the memory
@@ -149,10 +152,11 @@ def decode_normalised(asset: Asset, dims: tuple[int, int, int] | None = None, ti
     return out
 
 
-def decode(asset: Asset, dims: tuple[int, int, int] | None = None, time: float | None = None) -> np.ndarray:
+def decode(asset: Asset, dims: tuple[int, int, int] | None = None, time: float | None = None,
+           sampler=None) -> np.ndarray:
     """float32 (Z, Y, X) in the source's units."""
     lo, hi = asset.value_range
-    return decode_normalised(asset, dims, time) * np.float32(hi - lo) + np.float32(lo)
+    return decode_normalised(asset, dims, time, sampler) * np.float32(hi - lo) + np.float32(lo)
 
 
 class AssetField:
