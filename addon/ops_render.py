@@ -87,9 +87,8 @@ class NEUVOL_OT_render(bpy.types.Operator):
 
     @reports_errors
     def execute(self, context):
-        from ..core.evaluator import AssetField
-        from ..core.render import render
         from .frames import object_time
+        from .renderers import asset_renderer
 
         obj = active_neural_object(context)
         scene = context.scene
@@ -98,14 +97,16 @@ class NEUVOL_OT_render(bpy.types.Operator):
         wm = context.window_manager
         wm.progress_begin(0, 100)
         try:
-            result = render(AssetField(asset, object_time(obj, scene)), camera, transfer_function(obj), render_settings(obj),
-                            box_to_world=object_box(obj),
-                            progress=lambda _r, fraction: wm.progress_update(int(100 * fraction)) or True)
+            renderer = asset_renderer(asset, "render")
+            result = renderer.render(camera, transfer_function(obj), render_settings(obj), object_box(obj),
+                                     object_time(obj, scene),
+                                     progress=lambda _r, fraction: wm.progress_update(int(100 * fraction)) or True)
         finally:
             wm.progress_end()
         image = store_image(result.rgba)
         path = self.filepath or scene.neuvol.exr_path
-        message = f"Rendered {obj.name} into image '{image.name}' ({camera.width}x{camera.height}, {result.seconds:.1f} s)"
+        message = (f"Rendered {obj.name} into image '{image.name}' ({camera.width}x{camera.height}, "
+                   f"{result.seconds:.1f} s on the {renderer.backend.upper()})")
         if path:
             path = bpy.path.abspath(path)
             write_exr(path, result.rgba, result.depth)

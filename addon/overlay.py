@@ -70,21 +70,20 @@ def view_key(region, region_3d, obj) -> tuple:
 
 def make_render_job(obj, region, region_3d):
     """Everything bpy-side is read now; the returned job(scale) -> job(keep_going) runs anywhere."""
-    from ..core.evaluator import AssetField
-    from ..core.render import render
     from .frames import object_time
+    from .renderers import asset_renderer
 
     asset = load_object_asset(obj)
     tf = transfer_function(obj)
     box = object_box(obj)
     settings = render_settings(obj, threads=1)
     cameras = {s: view_camera(region, region_3d, s) for s in SCALES}
-    field_ = AssetField(asset, object_time(obj))
+    renderer = asset_renderer(asset, "preview")
+    time = object_time(obj)
 
     def for_scale(scale):
         def job(keep_going):
-            result = render(field_, cameras[scale], tf, settings, box_to_world=box,
-                            progress=lambda _r, _f: keep_going())
+            result = renderer.render(cameras[scale], tf, settings, box, time, progress=lambda _r, _f: keep_going())
             return result.rgba if result.complete else None
         return job
 

@@ -1,4 +1,5 @@
-"""Add-on preferences: which Python trains (it needs PyTorch) and the default device."""
+"""Add-on preferences: which Python trains (it needs PyTorch), the training device, and where
+neural volumes are rendered (core/backend.py's rule: CUDA when usable, else the CPU)."""
 from __future__ import annotations
 
 import sys
@@ -30,11 +31,20 @@ class NeuvolPreferences(bpy.types.AddonPreferences):
                ("cuda", "CUDA", "Train on the GPU")],
         default="auto",
     )
+    render_device: bpy.props.EnumProperty(
+        name="Render Device",
+        description="Where the viewport preview and Render Neural Volume evaluate the network",
+        items=[("auto", "Auto", "The CUDA ray marcher when an NVIDIA GPU and cuda-python are available, else CPU"),
+               ("cpu", "CPU", "Always the CPU renderer"),
+               ("cuda", "CUDA", "The CUDA ray marcher; an error when it is not available")],
+        default="auto",
+    )
 
     def draw(self, context):
         layout = self.layout
         layout.prop(self, "python_path")
         layout.prop(self, "device")
+        layout.prop(self, "render_device")
         if training_python() is None:
             layout.label(text=TORCH_HINT, icon="INFO")
 
@@ -42,6 +52,11 @@ class NeuvolPreferences(bpy.types.AddonPreferences):
 def preferences() -> NeuvolPreferences | None:
     addon = bpy.context.preferences.addons.get(ROOT_PACKAGE)
     return addon.preferences if addon is not None else None
+
+
+def render_device() -> str:
+    prefs = preferences()
+    return prefs.render_device if prefs is not None else "auto"
 
 
 def training_python() -> str | None:

@@ -112,11 +112,13 @@ class AssetRenderer(_Fallback):
             self._field = AssetField(self.asset, time)
         return self._field
 
-    def render(self, camera, tf, settings=None, box_to_world=None, time: float | None = None):
+    def render(self, camera, tf, settings=None, box_to_world=None, time: float | None = None, progress=None):
+        """RenderResult; `progress` (CPU only: the GPU frame is one launch) as in core/render.render."""
         if self.gpu is not None:
             out = self._try_gpu(lambda g: g.render(camera, tf, settings, box_to_world, time))
             if out is not None:
                 return out
         from .render import render
 
-        return render(self.field(time), camera, tf, settings, np.eye(4) if box_to_world is None else box_to_world)
+        box = np.eye(4) if box_to_world is None else box_to_world
+        return render(self.field(time), camera, tf, settings, box, progress)

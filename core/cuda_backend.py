@@ -531,6 +531,11 @@ class CudaDevice:
         self.sm_count = _ck(drv.cuDeviceGetAttribute(a.CU_DEVICE_ATTRIBUTE_MULTIPROCESSOR_COUNT, self.dev), "attr")
         self._functions: dict[KernelVariant, tuple] = {}
 
+    def make_current(self) -> None:
+        """Bind this GPU's context to the calling thread: contexts are per thread, and the
+        Blender preview renders on a worker thread."""
+        _ck(_drv().cuCtxSetCurrent(self.ctx), "cuCtxSetCurrent")
+
     def function(self, v: KernelVariant):
         """(CUfunction, CompiledKernel) for a variant, compiled for this GPU and loaded once."""
         if v in self._functions:
@@ -691,6 +696,7 @@ class CudaEvaluator:
         self.device.launch(v, (max(blocks, 1), 1), p)
 
     def _run(self, u: np.ndarray, method: str, time: float | None):
+        self.device.make_current()
         u = np.ascontiguousarray(u, dtype=np.float32).reshape(-1, 3)
         n = u.shape[0]
         du = self.device.to_device(u)
@@ -734,6 +740,7 @@ class CudaRenderer:
         from .render import RenderSettings, _check_box, empty_bricks, skip_distances
         from .transfer import lookup
 
+        self.device.make_current()
         settings = settings if settings is not None else RenderSettings()
         settings.validate()
         grad = settings.gradient_method if (settings.mode == "iso" or settings.shading) else "none"

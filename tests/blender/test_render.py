@@ -2,6 +2,7 @@
 scene camera into an Image and an EXR that match the core renderer."""
 from __future__ import annotations
 
+import importlib
 import shutil
 import sys
 
@@ -14,7 +15,7 @@ pytestmark = pytest.mark.blender
 
 
 def addon_module(name):
-    return sys.modules[f"{MODULE}.addon.{name}"]
+    return importlib.import_module(f"{MODULE}.addon.{name}")
 
 
 def import_asset(path):
@@ -196,3 +197,26 @@ def test_neural_render_is_composited_over_the_render_result(blank, fuel_asset, t
     got, _ = load_exr(tmp_path / "composited.exr")
     want = neural + (1.0 - neural[..., 3:]) * np.array([*backdrop, 1.0], dtype=np.float32)
     np.testing.assert_allclose(got, want, atol=2e-3)
+
+
+def test_render_device_preference_picks_the_backend(blank, fuel_asset, monkeypatch):
+    """Auto without a GPU renders on the CPU; CUDA without one is a reported error, not a crash;
+    the renderer (and so the uploaded asset) is reused between renders."""
+    cb = importlib.import_module(f"{MODULE}.core.cuda_backend")
+    monkeypatch.setattr(cb, "cuda_status", lambda: (False, "no NVIDIA driver: libcuda.so not found"))
+    renderers = addon_module("renderers")
+    renderers.clear()
+    obj = import_asset(fuel_asset)
+    add_camera(blank, size=(16, 12))
+    prefs = addon_module("preferences").preferences()
+    prefs.render_device = "auto"
+    assert bpy.ops.neuvol.render() == {"FINISHED"}
+    asset = addon_module("storage").load_object_asset(obj)
+    r = renderers.asset_renderer(asset, "render")
+    assert r.backend == "cpu" and renderers.asset_renderer(asset, "render") is r
+    prefs.render_device = "cuda"
+    try:
+        with pytest.raises(RuntimeError, match="--device cuda: no NVIDIA driver"):
+            bpy.ops.neuvol.render()
+    finally:
+        prefs.render_device = "auto"
