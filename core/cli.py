@@ -241,32 +241,14 @@ def _sampler(asset, device: str):
 
 def cmd_decode(args) -> int:
     from .asset import load_asset
-    from .evaluator import decode
-    from .volume import Volume
-    from .volume_io import write_volume
+    from .decode_io import write_decoded
 
     asset = load_asset(args.asset)
     dims = tuple(args.resolution) if args.resolution else tuple(asset.dims)
     out = Path(args.output)
     outputs = _decode_outputs(args, asset, out)
-    for path, _ in outputs:
-        if path.suffix.lower() not in (".raw", ".npy", ".vdb"):
-            raise NeuvolError(f"{path}: unknown volume file extension '{path.suffix}' (known: .raw, .npy, .vdb)")
-        if not path.parent.is_dir():
-            raise NeuvolError(f"{path}: directory {path.parent} does not exist")
     dtype = args.dtype or ("float32" if out.suffix.lower() == ".vdb" else asset.header.get("source", {}).get("dtype", "float32"))
-    # A different resolution covers the same box: scale the index axes accordingly.
-    m = np.array(asset.normalised_to_world())
-    u_from_index = np.eye(4)
-    u_from_index[:3, :3] = np.diag(1.0 / np.array(dims, dtype=np.float64))
-    u_from_index[:3, 3] = 0.5 / np.array(dims, dtype=np.float64)
-    sampler = _sampler(asset, args.device)
-    for path, time in outputs:
-        data = decode(asset, dims, time, sampler)
-        if np.issubdtype(np.dtype(dtype), np.integer):
-            info = np.iinfo(dtype)
-            data = np.clip(np.rint(data), info.min, info.max)
-        write_volume(path, Volume(data.astype(dtype), m @ u_from_index, args.asset))
+    write_decoded(asset, outputs, dims, dtype=dtype)
     record = {"output": str(out), "dims": list(dims), "dtype": dtype}
     if len(outputs) > 1 or outputs[0][1] is not None:
         record["files"] = [str(p) for p, _ in outputs]

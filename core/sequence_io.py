@@ -21,7 +21,7 @@ from typing import Sequence as Seq
 import numpy as np
 
 from .errors import NeuvolError
-from .volume import Volume
+from .volume import Volume, normalised_to_world
 from .volume_io import read_volume
 
 EXTENSIONS = (".raw", ".npy", ".vdb")
@@ -98,6 +98,26 @@ def parse_frames(text: str) -> list[int]:
     return sorted(frames)
 
 
+def format_frames(frames: Seq[int]) -> str:
+    """Frame numbers written back in `parse_frames`' syntax (`0-59`, `0-58:2`, `1-3,7`), so a
+    frame list travels as one short `--frames` argument however it was chosen."""
+    numbers = sorted(int(n) for n in frames)
+    parts: list[str] = []
+    i = 0
+    while i < len(numbers):
+        j = i + 1
+        step = numbers[j] - numbers[i] if j < len(numbers) else 1
+        while j < len(numbers) and numbers[j] - numbers[j - 1] == step:
+            j += 1
+        if j - i >= 3 or (j - i == 2 and step == 1):
+            parts.append(f"{numbers[i]}-{numbers[j - 1]}" + (f":{step}" if step > 1 else ""))
+        else:
+            j = i + 1
+            parts.append(str(numbers[i]))
+        i = j
+    return ",".join(parts)
+
+
 def _directory_pattern(folder: Path) -> FramePattern:
     """The one pattern a directory's volume files follow: the digit run that differs between them."""
     files = sorted(p.name for p in folder.iterdir() if p.is_file() and p.suffix.lower() in EXTENSIONS
@@ -105,20 +125,68 @@ def _directory_pattern(folder: Path) -> FramePattern:
     if len(files) < 2:
         raise NeuvolError(f"{folder}: a directory of frames needs at least two volume files "
                           f"({', '.join(EXTENSIONS)}), found {len(files)}")
+    return _common_pattern(folder, files, str(folder))
+
+
+def _common_pattern(folder: Path, files: list[str], where: str) -> FramePattern:
+    """The pattern several file names share: the one digit run that differs between them."""
     split = [re.split(r"(\d+)", f) for f in files]
     shapes = {tuple(p if i % 2 == 0 else "#" for i, p in enumerate(s)) for s in split}
     if len(shapes) != 1:
-        raise NeuvolError(f"{folder}: the volume files do not follow one naming pattern "
+        raise NeuvolError(f"{where}: the volume files do not follow one naming pattern "
                           f"(e.g. {files[0]} and {files[-1]}); give a pattern like name_####.vdb")
     parts = split[0]
     varying = [i for i in range(1, len(parts), 2) if len({int(s[i]) for s in split}) > 1]
     if len(varying) != 1:
-        raise NeuvolError(f"{folder}: cannot tell which number in the file names is the frame; "
+        raise NeuvolError(f"{where}: cannot tell which number in the file names is the frame; "
                           f"give a pattern like name_####.vdb")
     i = varying[0]
     # The shortest written number is the padding: 0001..0060 -> 4, 1..10 -> 1, 9999, 10000 -> 4.
     width = min(len(s[i]) for s in split)
     return FramePattern(str(folder / "".join(parts[:i])), width, "".join(parts[i + 1:]))
+
+
+def files_pattern(paths: Seq[str | os.PathLike]) -> tuple[FramePattern, list[int]]:
+    """The pattern and frame numbers of several chosen frame files (a file browser's selection)."""
+    files = [Path(p) for p in paths]
+    folders = {f.parent for f in files}
+    if len(files) < 2 or len(folders) != 1:
+        what = "at least two files" if len(files) < 2 else "files in one folder"
+        raise NeuvolError(f"{files[0] if files else '(no files)'}: a sequence of chosen frames needs {what}")
+    (folder,) = folders
+    pattern = _common_pattern(folder, sorted(f.name for f in files), str(folder))
+    names = {f.name for f in files}
+    frames = sorted(n for n, path in pattern.matches().items() if path.name in names)
+    if len(frames) != len(names):
+        raise NeuvolError(f"{folder}: the chosen files are not all frames of {Path(pattern.text()).name} "
+                          f"(their numbers are padded differently)")
+    return pattern, frames
+
+
+# Digit runs in a NAME_XxYxZ_DTYPE tail are sizes and types, never frame numbers.
+_NOT_FRAME = re.compile(r"\d+x\d+x\d+|(?:u?int|float)\d+")
+
+
+def sibling_pattern(path: str | os.PathLike) -> FramePattern | None:
+    """The numbered sequence a file is one frame of (`smoke_0007_64x96x64.vdb` next to
+    `smoke_0008_64x96x64.vdb`), as Blender's volume import detects `name_0001.vdb` siblings: the
+    digit run of the name with the most sibling files at the same padding; None when no other
+    frame exists. A run without leading zeros may also be unpadded (`f_9.vdb` .. `f_10.vdb`)."""
+    p = Path(path)
+    if not p.parent.is_dir():
+        return None
+    spans = [m.span() for m in _NOT_FRAME.finditer(p.name)]
+    best: tuple[int, FramePattern] | None = None
+    for m in re.finditer(r"\d+", p.name):
+        if any(a <= m.start() < b for a, b in spans):
+            continue
+        widths = {len(m[0])} | ({1} if not m[0].startswith("0") else set())
+        for width in sorted(widths, reverse=True):
+            pattern = FramePattern(str(p.parent / p.name[:m.start()]), width, p.name[m.end():])
+            count = len(pattern.matches())
+            if count >= 2 and (best is None or count >= best[0]):
+                best = (count, pattern)
+    return best[1] if best is not None else None
 
 
 def find_frames(source: str | os.PathLike, frames: Seq[int] | None = None) -> tuple[FramePattern, list[tuple[int, Path]]]:
@@ -222,30 +290,17 @@ def read_sequence(
     """
     pattern, listed = find_frames(source, frames)
     name = str(source) if Path(source).is_dir() else pattern.text()
-    vols: list[Volume] = []
-    for n, path in listed:
-        try:
-            vols.append(read_volume(path, shape=shape, dtype=dtype, byteorder=byteorder, grid=grid))
-        except NeuvolError as e:
-            raise NeuvolError(f"frame {n}: {e}") from None
+    vols = [_read_frame(n, path, shape, dtype, byteorder, grid) for n, path in listed]
     first = vols[0]
-    dtypes = {v.data.dtype for v in vols}
-    if len(dtypes) > 1:
-        other = next(v for v in vols if v.data.dtype != first.data.dtype)
-        raise NeuvolError(f"{other.source}: voxel type {other.data.dtype} differs from frame "
-                          f"{listed[0][0]}'s {first.data.dtype}")
+    for v in vols[1:]:
+        _check_dtype(v, listed[0][0], first.data.dtype)
     if box is None:
         ref = np.asarray(first.index_to_world, dtype=np.float64)
     else:
         ref = np.asarray(box[1], dtype=np.float64)
     offsets = [_lattice_offset(ref, v, n, listed[0][0] if box is None else None) for (n, _), v in zip(listed, vols)]
     if box is None:
-        lo = np.min(offsets, axis=0)
-        hi = np.max([o + np.array(v.dims) for o, v in zip(offsets, vols)], axis=0)
-        dims = tuple(int(d) for d in hi - lo)
-        to_world = ref.copy()
-        to_world[:3, 3] = ref[:3, :3] @ lo + ref[:3, 3]
-        offsets = [o - lo for o in offsets]
+        dims, to_world, offsets = _union_box(ref, offsets, [v.dims for v in vols])
     else:
         dims = tuple(int(d) for d in box[0])
         to_world = ref.copy()
@@ -260,6 +315,78 @@ def read_sequence(
         data[t, oz:oz + vz, oy:oy + vy, ox:ox + vx] = v.data
     return VolumeSequence(data, [n for n, _ in listed], to_world, name, first.grid_name,
                           [v.nbytes for v in vols], [p for _, p in listed])
+
+
+@dataclass
+class SequenceBox:
+    """Where a sequence's frames lie and what they weigh, without their voxels: what an importer
+    needs to place a sequence (and report its size) before anything is trained.
+
+    Same frames, dims, index_to_world, grid name and frame_bytes as `read_sequence` gives.
+    """
+
+    frames: list[int]
+    dims: tuple[int, int, int]
+    index_to_world: np.ndarray
+    source: str
+    grid_name: str
+    dtype: np.dtype
+    frame_bytes: list[int]
+
+    @property
+    def nbytes(self) -> int:
+        return int(sum(self.frame_bytes))
+
+    def normalised_to_world(self) -> np.ndarray:
+        return normalised_to_world(self.dims, self.index_to_world)
+
+
+def scan_sequence(
+    source: str | os.PathLike,
+    *,
+    frames: Seq[int] | None = None,
+    shape: Seq[int] | None = None,
+    dtype: str | np.dtype | None = None,
+    byteorder: str = "little",
+    grid: str | None = None,
+) -> SequenceBox:
+    """The box `read_sequence` puts these frames in, reading one frame at a time, so that a long
+    cache is never held in memory whole (Blender imports it before a training process reads it)."""
+    pattern, listed = find_frames(source, frames)
+    name = str(source) if Path(source).is_dir() else pattern.text()
+    first = _read_frame(*listed[0], shape, dtype, byteorder, grid)
+    ref = np.asarray(first.index_to_world, dtype=np.float64)
+    offsets, dims, nbytes = [np.zeros(3, dtype=np.int64)], [first.dims], [first.nbytes]
+    for n, path in listed[1:]:
+        v = _read_frame(n, path, shape, dtype, byteorder, grid)
+        _check_dtype(v, listed[0][0], first.data.dtype)
+        offsets.append(_lattice_offset(ref, v, n, listed[0][0]))
+        dims.append(v.dims)
+        nbytes.append(v.nbytes)
+    box_dims, to_world, _ = _union_box(ref, offsets, dims)
+    return SequenceBox([n for n, _ in listed], box_dims, to_world, name, first.grid_name, first.data.dtype, nbytes)
+
+
+def _read_frame(n: int, path: Path, shape, dtype, byteorder: str, grid: str | None) -> Volume:
+    try:
+        return read_volume(path, shape=shape, dtype=dtype, byteorder=byteorder, grid=grid)
+    except NeuvolError as e:
+        raise NeuvolError(f"frame {n}: {e}") from None
+
+
+def _check_dtype(v: Volume, first_frame: int, first_dtype: np.dtype) -> None:
+    if v.data.dtype != first_dtype:
+        raise NeuvolError(f"{v.source}: voxel type {v.data.dtype} differs from frame {first_frame}'s {first_dtype}")
+
+
+def _union_box(ref: np.ndarray, offsets: list[np.ndarray], dims: list[tuple[int, int, int]]
+               ) -> tuple[tuple[int, int, int], np.ndarray, list[np.ndarray]]:
+    """(dims, index_to_world, each frame's offset in it) of the union of frame boxes on `ref`'s lattice."""
+    lo = np.min(offsets, axis=0)
+    hi = np.max([o + np.array(d) for o, d in zip(offsets, dims)], axis=0)
+    to_world = ref.copy()
+    to_world[:3, 3] = ref[:3, :3] @ lo + ref[:3, 3]
+    return tuple(int(d) for d in hi - lo), to_world, [o - lo for o in offsets]
 
 
 def _lattice_offset(ref: np.ndarray, v: Volume, n: int | None, ref_frame: int | None) -> np.ndarray:

@@ -49,12 +49,17 @@ class Volume:
         return float(self.data.min()), float(self.data.max())
 
     def normalised_to_world(self) -> np.ndarray:
-        """4x4 matrix from normalised [0, 1]^3 box coordinates (x, y, z) to world.
+        """4x4 matrix from normalised [0, 1]^3 box coordinates (x, y, z) to world."""
+        return normalised_to_world(self.dims, self.index_to_world)
 
-        Normalised u maps to index coordinates u * N - 0.5 (voxel centres at (i + .5) / N).
-        """
-        n = np.array(self.dims, dtype=np.float64)
-        u_to_index = np.eye(4)
-        u_to_index[:3, :3] = np.diag(n)
-        u_to_index[:3, 3] = -0.5
-        return np.asarray(self.index_to_world, dtype=np.float64) @ u_to_index
+
+def normalised_to_world(dims: tuple[int, int, int], index_to_world: np.ndarray) -> np.ndarray:
+    """4x4 matrix from the normalised box [0, 1]^3 of a `dims` grid to world (no voxels needed).
+
+    Normalised u maps to index coordinates u * N - 0.5 (voxel centres at (i + .5) / N).
+    """
+    n = np.array(dims, dtype=np.float64)
+    u_to_index = np.eye(4)
+    u_to_index[:3, :3] = np.diag(n)
+    u_to_index[:3, 3] = -0.5
+    return np.asarray(index_to_world, dtype=np.float64) @ u_to_index

@@ -1,0 +1,81 @@
+"""Decoding an asset into volume files: one file, or one file per frame of a sequence asset.
+
+`neuvol decode` and Blender's "Decode to Volume" both write through `write_decoded`. A set of
+frames is written all or nothing: each frame goes to a staging folder beside its target, and the
+files are moved into place only after every frame decoded, so a failure half-way (a full disk,
+Ctrl-C) leaves earlier files as they were instead of a sequence mixing two decodes.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .asset import Asset
+from .errors import NeuvolError
+from .evaluator import decode_normalised
+from .volume import Volume
+from .volume_io import write_volume
+
+
+def box_index_to_world(asset: Asset, dims: tuple[int, int, int]) -> np.ndarray:
+    """index_to_world of a `dims` grid that covers the asset's box: any decode resolution lands
+    where the source was."""
+    n = np.asarray(dims, dtype=np.float64)
+    u_from_index = np.eye(4)
+    u_from_index[:3, :3] = np.diag(1.0 / n)
+    u_from_index[:3, 3] = 0.5 / n
+    return np.asarray(asset.normalised_to_world()) @ u_from_index
+
+
+def write_decoded(asset: Asset, outputs: list[tuple[Path, float | None]], dims: tuple[int, int, int] | None = None,
+                  *, dtype: str = "float32", normalised: bool = False, index_to_world: np.ndarray | None = None,
+                  grid_name: str = "density", progress: Callable[[int, int], None] | None = None) -> None:
+    """Decode the asset at each (file, time) and write the files (.raw, .npy, .vdb).
+
+    normalised: values 0..1 over the source's range (what a Blender Principled Volume reads)
+    instead of source units. index_to_world: the files' transform; default the asset's box at
+    `dims`. Integer dtypes are rounded and clipped. progress(done, total) runs after each frame.
+    """
+    dims = tuple(int(d) for d in (dims or asset.dims))
+    outputs = [(Path(path), time) for path, time in outputs]
+    for path, _ in outputs:
+        if path.suffix.lower() not in (".raw", ".npy", ".vdb"):
+            raise NeuvolError(f"{path}: unknown volume file extension '{path.suffix}' (known: .raw, .npy, .vdb)")
+        if not path.parent.is_dir():
+            raise NeuvolError(f"{path}: directory {path.parent} does not exist")
+    to_world = box_index_to_world(asset, dims) if index_to_world is None else np.asarray(index_to_world)
+    staging: dict[Path, Path] = {}
+    staged: list[tuple[Path, Path]] = []
+    try:
+        for i, (path, time) in enumerate(outputs):
+            if path.parent not in staging:
+                staging[path.parent] = Path(tempfile.mkdtemp(prefix=".neuvol-decode-", dir=path.parent))
+            tmp = staging[path.parent] / path.name
+            try:
+                write_volume(tmp, Volume(_values(asset, dims, time, dtype, normalised), to_world), grid_name=grid_name)
+            except NeuvolError as e:  # name the target, not the staging folder
+                raise NeuvolError(str(e).replace(str(tmp), str(path))) from None
+            staged.append((tmp, path))
+            if progress is not None:
+                progress(i + 1, len(outputs))
+        for tmp, path in staged:
+            os.replace(tmp, path)
+    finally:
+        for folder in staging.values():
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+def _values(asset: Asset, dims: tuple[int, int, int], time: float | None, dtype: str, normalised: bool) -> np.ndarray:
+    data = decode_normalised(asset, dims, time)
+    if not normalised:
+        lo, hi = asset.value_range
+        data = data * np.float32(hi - lo) + np.float32(lo)
+    if np.issubdtype(np.dtype(dtype), np.integer):
+        info = np.iinfo(dtype)
+        data = np.clip(np.rint(data), info.min, info.max)
+    return data.astype(dtype)
