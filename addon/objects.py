@@ -62,6 +62,16 @@ def native_volume_object(context, name: str, vdb_path: str, parent, in_unit_box:
     return obj
 
 
+def play_as_sequence(volume, first: int, last: int, offset: float) -> None:
+    """Make a native Volume play the files first..last of its filepath's sequence the way a neural
+    object with this neuvol_frame_offset plays its source frames (Extend: the ends hold)."""
+    from .sequences import native_timing
+
+    volume.is_sequence = True
+    volume.frame_start, volume.frame_offset, volume.frame_duration = native_timing(first, last, offset)
+    volume.sequence_mode = "EXTEND"
+
+
 def active_neural_object(context):
     """The active object if it is a neural volume (its children are accepted too)."""
     obj = context.active_object

@@ -1,8 +1,15 @@
-"""Import operators: a volume file or an existing Volume object becomes a neural-volume object.
+"""Import operators: a volume file, a sequence of frames, an existing Volume object or a fluid
+domain's cache becomes a neural-volume object.
 
 The original stays visible as a native Volume object (parented to the neural one) until the
 asset exists; raw/npy data (voxel size 1, no placement of its own) is scaled to `size` and centred
 at the 3D cursor, a VDB keeps its own transform, an .nvol asset its stored one.
+
+A sequence (a frame pattern `name_####.vdb`, a numbered file with its sibling frames, several
+chosen frames, a folder of frames or a fluid cache) is recorded as a pattern plus a frame list
+and placed by the union of its frames' boxes; its timing follows `sequences.py`: scene frame 1
+shows the first frame as in Blender's own volume import, a native sequence or fluid domain
+keeps its own timing through `neuvol_frame_offset`.
 """
 from __future__ import annotations
 
@@ -14,11 +21,14 @@ import bpy
 import numpy as np
 from bpy_extras.io_utils import ImportHelper
 
-from .objects import create_neural_object, native_volume_object
+from .frames import OFFSET_KEY
+from .objects import create_neural_object, native_volume_object, play_as_sequence
 from .package import user_dir
 from .placement import fitted_index_to_world, unit_index_to_world
 from .properties import DTYPES
 from .reporting import reports_errors
+from .sequences import (blender_frame_pattern, fluid_cache_pattern, fluid_cell_to_object, fluid_index_to_world,
+                        neural_offset, plays_natively)
 
 
 def _relpath(path: str) -> str:
@@ -33,6 +43,38 @@ def _record_source(obj, path: str, volume, grid: str) -> None:
     dtype = str(volume.data.dtype)
     s.source_dtype = dtype if dtype in {d[0] for d in DTYPES} else "float32"
     s.original_bytes = float(volume.nbytes)
+
+
+def _record_sequence(obj, pattern: str, box) -> None:
+    """The source of a sequence: pattern, frames and what they weigh together (all frames)."""
+    from ..core.sequence_io import format_frames
+
+    s = obj.neuvol
+    s.source_path = _relpath(pattern)
+    s.source_frames = format_frames(box.frames)
+    s.source_frame_count = len(box.frames)
+    s.source_grid = box.grid_name if pattern.lower().endswith(".vdb") else ""
+    s.source_dims = box.dims
+    dtype = str(box.dtype)
+    s.source_dtype = dtype if dtype in {d[0] for d in DTYPES} else "float32"
+    s.original_bytes = float(box.nbytes)
+
+
+def _sequence_name(pattern: str) -> str:
+    """smoke_####_64x96x64.vdb -> smoke, fluid_data_%04d.vdb -> fluid_data."""
+    stem = re.sub(r"#+|%0?\d*d", "", Path(pattern).stem)
+    stem = re.sub(r"_\d+x\d+x\d+(_[a-z0-9]+)?$", "", stem)
+    return stem.strip("_.- ") or Path(pattern).parent.name or "sequence"
+
+
+def _scan(pattern: str, frames: list[int] | None, **read):
+    from ..core.errors import NeuvolError
+    from ..core.sequence_io import scan_sequence
+
+    box = scan_sequence(pattern, frames=frames, **read)
+    if len(box.frames) < 2:
+        raise NeuvolError(f"{pattern}: a sequence needs at least two frames, found {len(box.frames)}")
+    return box
 
 
 def write_preview_vdb(volume, name: str) -> str:
@@ -66,6 +108,15 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
     bl_options = {"REGISTER", "UNDO"}
 
     filter_glob: bpy.props.StringProperty(default="*.raw;*.npy;*.vdb;*.nvol", options={"HIDDEN"})
+    files: bpy.props.CollectionProperty(type=bpy.types.OperatorFileListElement, options={"HIDDEN", "SKIP_SAVE"})
+    directory: bpy.props.StringProperty(subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"})
+    use_sequence: bpy.props.BoolProperty(name="Sequence", default=True,
+                                         description="A numbered file (name_0001.vdb) imports with its sibling frames "
+                                                     "as one time-varying volume, and several chosen files as one "
+                                                     "sequence; off: each file on its own")
+    frames: bpy.props.StringProperty(name="Frames",
+                                     description="Source frames of a sequence, e.g. 1-100, 1-100:2 or 1,5,9-12; "
+                                                 "empty = every frame file")
     dims: bpy.props.IntVectorProperty(name="Dimensions", size=3, min=0, default=(0, 0, 0),
                                       description="Voxels in x, y, z of a .raw file; 0 = from the file name NAME_XxYxZ_DTYPE.raw")
     dtype: bpy.props.EnumProperty(name="Type", items=[("auto", "From Name", "From the file name")] + DTYPES,
@@ -90,23 +141,98 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
 
     @reports_errors
     def execute(self, context):
+        paths = self._chosen_paths()
+        if len(paths) > 1 and not self.use_sequence:
+            objs = [self._import_file(context, path) for path in paths]
+            self.report({"INFO"}, f"Imported {len(objs)} volumes")
+            return {"FINISHED"}
+        source = self._sequence_source(paths)
+        if source is not None:
+            obj = self._import_sequence(context, *source)
+            s = obj.neuvol
+            self.report({"INFO"}, f"Imported {obj.name}: {s.source_frame_count} frames ({s.source_frames}) in a "
+                                  f"{s.source_dims[0]}x{s.source_dims[1]}x{s.source_dims[2]} box")
+            return {"FINISHED"}
+        obj = self._import_file(context, paths[0])
+        self.report({"INFO"}, f"Imported {obj.name} ({obj.neuvol.source_dims[0]}x{obj.neuvol.source_dims[1]}x{obj.neuvol.source_dims[2]})")
+        return {"FINISHED"}
+
+    def _chosen_paths(self) -> list[str]:
+        """The file browser's selection when several files are chosen, else `filepath`."""
+        names = [f.name for f in self.files if f.name]
+        if len(names) > 1:
+            folder = bpy.path.abspath(self.directory)
+            return [os.path.join(folder, name) for name in names]
+        return [bpy.path.abspath(self.filepath)]
+
+    def _sequence_source(self, paths: list[str]) -> tuple[str, list[int] | None] | None:
+        """(pattern, frames or None for every file) when the choice is a sequence, else None."""
+        from ..core.errors import NeuvolError
+        from ..core.sequence_io import files_pattern, find_frames, is_sequence, parse_frames, sibling_pattern
+
+        frames = parse_frames(self.frames) if self.frames.strip() else None
+        if len(paths) > 1:
+            pattern, chosen = files_pattern(paths)
+            return pattern.text(), frames if frames is not None else chosen
+        path = paths[0]
+        if os.path.isdir(path):
+            fluid = fluid_cache_pattern(path)
+            return (fluid.text() if fluid is not None else find_frames(path)[0].text()), frames
+        if is_sequence(path):
+            return path, frames
+        if not os.path.isfile(path):
+            raise NeuvolError(f"{path}: no such file")
+        siblings = sibling_pattern(path) if self.use_sequence and not path.lower().endswith(".nvol") else None
+        if siblings is not None:
+            return siblings.text(), frames
+        if frames is not None:
+            raise NeuvolError(f"{path}: Frames applies to sequences; this file has no numbered sibling frames")
+        return None
+
+    def _import_file(self, context, path: str):
         from ..core.errors import NeuvolError
 
-        path = bpy.path.abspath(self.filepath)
         if not os.path.isfile(path):
             raise NeuvolError(f"{path}: no such file")
         ext = Path(path).suffix.lower()
         name = re.sub(r"_\d+x\d+x\d+_[a-z0-9]+$", "", Path(path).stem) or Path(path).stem  # fuel_64x33x32_uint8 -> fuel
         if ext == ".nvol":
-            obj = self._import_asset(context, path, name)
-        elif ext == ".vdb":
-            obj = self._import_vdb(context, path, name)
-        elif ext in (".raw", ".npy"):
-            obj = self._import_array(context, path, name)
+            return self._import_asset(context, path, name)
+        if ext == ".vdb":
+            return self._import_vdb(context, path, name)
+        if ext in (".raw", ".npy"):
+            return self._import_array(context, path, name)
+        raise NeuvolError(f"{path}: unsupported file type {ext!r} (expected .raw, .npy, .vdb or .nvol)")
+
+    def _import_sequence(self, context, pattern: str, frames: list[int] | None):
+        from ..core.errors import NeuvolError
+        from ..core.sequence_io import parse_pattern
+        from ..core.volume import normalised_to_world
+
+        ext = Path(pattern).suffix.lower()
+        if ext not in (".raw", ".npy", ".vdb"):
+            raise NeuvolError(f"{pattern}: a sequence is made of .raw, .npy or .vdb frames")
+        raw = ext == ".raw"
+        box = _scan(pattern, frames, grid=self.grid or None, shape=tuple(self.dims) if raw and all(self.dims) else None,
+                    dtype=None if not raw or self.dtype == "auto" else self.dtype)
+        name = _sequence_name(pattern)
+        if ext == ".vdb":
+            n2w = box.normalised_to_world()
         else:
-            raise NeuvolError(f"{path}: unsupported file type {ext!r} (expected .raw, .npy, .vdb or .nvol)")
-        self.report({"INFO"}, f"Imported {obj.name} ({obj.neuvol.source_dims[0]}x{obj.neuvol.source_dims[1]}x{obj.neuvol.source_dims[2]})")
-        return {"FINISHED"}
+            n2w = normalised_to_world(box.dims, fitted_index_to_world(box.dims, self.size, context.scene.cursor.location))
+        obj = create_neural_object(context, name, n2w)
+        _record_sequence(obj, pattern, box)
+        offset = float(box.frames[0] - 1)  # scene frame 1 shows the first frame, as Blender's volume import does
+        obj[OFFSET_KEY] = offset
+        if self.show_original and ext == ".vdb":
+            parsed = parse_pattern(pattern)
+            original = native_volume_object(context, f"{name} original", str(parsed.path(box.frames[0])), obj,
+                                            in_unit_box=False)
+            original.data.display.density = 1.0
+            if plays_natively(parsed):  # else Blender would read another number as the frame: show the first
+                play_as_sequence(original.data, box.frames[0], box.frames[-1], offset)
+            obj.neuvol.original = original
+        return obj
 
     def _import_array(self, context, path, name):
         from ..core.volume import Volume
@@ -143,6 +269,11 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
         obj.neuvol.asset_path = _relpath(path)
         obj.neuvol.source_dims = asset.dims
         apply_asset_stats(obj, asset, os.path.getsize(path))
+        frames = (asset.header.get("sequence") or {}).get("frames")
+        if frames:
+            from ..core.sequence_io import format_frames
+
+            obj.neuvol.source_frames, obj.neuvol.source_frame_count = format_frames(frames), len(frames)
         return obj
 
 
@@ -170,15 +301,100 @@ class NEUVOL_OT_from_volume_object(bpy.types.Operator):
         path = bpy.path.abspath(volume.filepath)
         volume.grids.load()
         grid = volume.grids[volume.grids.active_index].name if len(volume.grids) else ""
-        source = read_volume(path, grid=grid or None)
-        n2w = np.array(original.matrix_world) @ source.normalised_to_world()
-        obj = create_neural_object(context, original.name + " neural", n2w)
-        _record_source(obj, path, source, source.grid_name)
+        if volume.is_sequence:
+            obj = self._from_sequence(context, original, path, grid)
+        else:
+            source = read_volume(path, grid=grid or None)
+            n2w = np.array(original.matrix_world) @ source.normalised_to_world()
+            obj = create_neural_object(context, original.name + " neural", n2w)
+            _record_source(obj, path, source, source.grid_name)
         obj.neuvol.original = original
         return {"FINISHED"}
 
+    def _from_sequence(self, context, original, path: str, grid: str):
+        """The files the native sequence plays, at the scene frames it plays them."""
+        from ..core.errors import NeuvolError
 
-CLASSES = (NEUVOL_OT_import_volume, NEUVOL_OT_from_volume_object)
+        volume = original.data
+        pattern = blender_frame_pattern(path)
+        if pattern is None or volume.frame_duration < 1:
+            why = "has no frame number before its extension" if pattern is None else "has a frame duration of 0"
+            raise NeuvolError(f"{original.name}: a volume sequence whose file {Path(path).name} {why}")
+        first, last = volume.frame_offset + 1, volume.frame_offset + volume.frame_duration
+        frames = [n for n in sorted(pattern.matches()) if first <= n <= last]
+        box = _scan(pattern.text(), frames or [first], grid=grid or None)
+        obj = create_neural_object(context, original.name + " neural",
+                                   np.array(original.matrix_world) @ box.normalised_to_world())
+        _record_sequence(obj, pattern.text(), box)
+        obj[OFFSET_KEY] = float(neural_offset(volume.frame_start, volume.frame_offset))
+        if volume.sequence_mode in {"REPEAT", "PING_PONG"}:
+            self.report({"WARNING"}, f"{original.name}: the neural volume plays the sequence once and then holds "
+                                     f"the last frame; {volume.sequence_mode.replace('_', '-').lower()} is not followed")
+        return obj
+
+
+class NEUVOL_OT_from_fluid_domain(bpy.types.Operator):
+    """Make a neural-volume object from the active smoke domain's baked OpenVDB cache (density grid)"""
+
+    bl_idname = "neuvol.from_fluid_domain"
+    bl_label = "Neural Volume from Fluid Domain"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return fluid_domain(context.active_object) is not None
+
+    @reports_errors
+    def execute(self, context):
+        from ..core.errors import NeuvolError
+        from ..core.volume import normalised_to_world
+
+        domain = context.active_object
+        d = fluid_domain(domain)
+        why = ("is not a gas domain (only smoke and fire have a density grid)" if d.domain_type != "GAS" else
+               "caches its data in another format than OpenVDB" if d.cache_data_format != "OPENVDB" else
+               "uses an adaptive domain (its cached grid moves from frame to frame)" if d.use_adaptive_domain else "")
+        if why:
+            raise NeuvolError(f"{domain.name}: the fluid domain {why}")
+        folder = bpy.path.abspath(d.cache_directory)
+        pattern = fluid_cache_pattern(folder)
+        if pattern is None:
+            raise NeuvolError(f"{folder}: no baked fluid_data_####.vdb files in its data folder (bake the domain first)")
+        frames = [n for n in sorted(pattern.matches()) if d.cache_frame_start <= n <= d.cache_frame_end]
+        if len(frames) < 2:
+            raise NeuvolError(f"{pattern.text()}: {len(frames)} baked frame(s) between the domain's cache start "
+                              f"{d.cache_frame_start} and end {d.cache_frame_end}; a sequence needs two")
+        box = _scan(pattern.text(), frames, grid="density")
+        cells = np.array(domain.matrix_world) @ fluid_cell_to_object(*_mesh_bounds(domain), domain.scale,
+                                                                     d.resolution_max)
+        obj = create_neural_object(context, domain.name + " neural",
+                                   normalised_to_world(box.dims, fluid_index_to_world(box.index_to_world, cells)))
+        _record_sequence(obj, pattern.text(), box)
+        obj[OFFSET_KEY] = float(-d.cache_frame_offset)  # the domain shows cache frame f - offset at scene frame f
+        obj.neuvol.original = domain
+        self.report({"INFO"}, f"Imported {obj.name}: {len(box.frames)} cached frames ({obj.neuvol.source_frames})")
+        return {"FINISHED"}
+
+
+def fluid_domain(obj):
+    """The Fluid modifier's domain settings of a domain object, else None."""
+    if obj is None:
+        return None
+    for modifier in obj.modifiers:
+        if modifier.type == "FLUID" and modifier.fluid_type == "DOMAIN":
+            return modifier.domain_settings
+    return None
+
+
+def _mesh_bounds(obj) -> tuple[np.ndarray, np.ndarray]:
+    """Minimum and maximum corner of the object's own mesh (what Blender splits into fluid cells)."""
+    co = np.empty(len(obj.data.vertices) * 3, dtype=np.float64)
+    obj.data.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3)
+    return co.min(axis=0), co.max(axis=0)
+
+
+CLASSES = (NEUVOL_OT_import_volume, NEUVOL_OT_from_volume_object, NEUVOL_OT_from_fluid_domain)
 
 
 def menu_import(self, context):

@@ -39,7 +39,13 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
 
     # Where the original came from (what `compress` trains on).
     source_path: bpy.props.StringProperty(name="Source", subtype="FILE_PATH", options=BLEND_RELATIVE,
-                                          description="Original volume file (.raw, .npy or .vdb)")
+                                          description="Original volume file (.raw, .npy or .vdb), or the frame "
+                                                      "pattern of a sequence (name_####.vdb)")
+    source_frames: bpy.props.StringProperty(name="Frames",
+                                            description="Source frames of a sequence (A-B[:STEP], comma-separated), "
+                                                        "as imported; empty for a single volume")
+    source_frame_count: bpy.props.IntProperty(name="Frame Count", default=0, min=0,
+                                              description="Number of source frames; 0 for a single volume")
     source_grid: bpy.props.StringProperty(name="Grid", description="VDB grid that is compressed")
     source_dims: bpy.props.IntVectorProperty(name="Dimensions", size=3, min=1, default=(1, 1, 1),
                                              description="Voxels in x, y, z")
@@ -65,6 +71,12 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
     device: bpy.props.EnumProperty(name="Device", default="auto",
                                    items=[("auto", "Auto", "CUDA when available, else CPU"),
                                           ("cpu", "CPU", ""), ("cuda", "CUDA", "")])
+    keyframe_every: bpy.props.IntProperty(name="Keyframe Every", default=10, min=1,
+                                          description="Sequences: a latent grid every K-th source frame and at the "
+                                                      "last; fewer keyframes leave more bytes per grid")
+    train_every: bpy.props.IntProperty(name="Train Every", default=1, min=1,
+                                       description="Sequences: train on every N-th frame and the keyframes; the "
+                                                   "frames in between are interpolated")
 
     # Training state and results (shown in the panel).
     training: bpy.props.BoolProperty(name="Training", default=False)

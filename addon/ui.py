@@ -3,8 +3,10 @@ from __future__ import annotations
 
 import bpy
 
+from .frames import OFFSET_KEY
 from .objects import active_neural_object
 from .ops_compress import JOBS
+from .ops_import import fluid_domain
 from .storage import embedded_bytes
 
 
@@ -19,6 +21,8 @@ class NEUVOL_PT_main(bpy.types.Panel):
         layout.operator("neuvol.import_volume", icon="IMPORT")
         if context.active_object is not None and context.active_object.type == "VOLUME":
             layout.operator("neuvol.from_volume_object", icon="VOLUME_DATA")
+        if fluid_domain(context.active_object) is not None:
+            layout.operator("neuvol.from_fluid_domain", icon="MOD_FLUIDSIM")
         obj = active_neural_object(context)
         if obj is None:
             layout.label(text="Select a neural-volume object")
@@ -32,6 +36,10 @@ class NEUVOL_PT_main(bpy.types.Panel):
         row.enabled = s.source_path.lower().endswith(".raw")
         row.prop(s, "source_dims", text="")
         row.prop(s, "source_dtype", text="")
+        if s.source_frames:
+            col.label(text=f"{s.source_frame_count} frames: {s.source_frames}", icon="SEQUENCE")
+        if OFFSET_KEY in obj:
+            col.prop(obj, f'["{OFFSET_KEY}"]', text="Frame Offset")
 
 
 class _NeuralSubPanel:
@@ -60,6 +68,9 @@ class NEUVOL_PT_compress(_NeuralSubPanel, bpy.types.Panel):
         col.prop(s, "max_bytes")
         col.prop(s, "time_limit")
         col.prop(s, "device")
+        if s.source_frames:
+            col.prop(s, "keyframe_every")
+            col.prop(s, "train_every")
         if obj.name in JOBS:
             job = JOBS[obj.name]
             layout.progress(factor=job.fraction, type="BAR", text=job.status)
@@ -71,6 +82,8 @@ class NEUVOL_PT_compress(_NeuralSubPanel, bpy.types.Panel):
         if s.asset_bytes:
             box = layout.box()
             box.label(text=f"Ratio {s.achieved_ratio:.1f}  ·  {s.asset_bytes / 1024:.1f} KiB  ·  {s.psnr_db:.2f} dB")
+            if s.source_frames:
+                box.label(text=f"{_size(s.original_bytes)} over {s.source_frame_count} source frames")
         col = layout.column()
         col.prop(s, "asset_path")
         row = col.row()
@@ -78,6 +91,10 @@ class NEUVOL_PT_compress(_NeuralSubPanel, bpy.types.Panel):
         data = embedded_bytes(obj)
         if data is not None:
             row.label(text=f"{len(data) / 1024:.1f} KiB embedded")
+
+
+def _size(nbytes: float) -> str:
+    return f"{nbytes / 2**20:.1f} MiB" if nbytes >= 2**20 else f"{nbytes / 1024:.1f} KiB"
 
 
 class NEUVOL_PT_look(_NeuralSubPanel, bpy.types.Panel):
