@@ -23,19 +23,27 @@ JOBS: dict[str, TrainingJob] = {}
 
 
 def training_args(obj, output: str, ratio: float, time_limit: float, device: str, max_bytes: int) -> list[str]:
-    """CLI arguments that train on the object's source as it was imported (dims/type/grid)."""
+    """CLI arguments that train on the object's source as it was imported (dims/type/grid, and a
+    sequence's pattern, frames and keyframe/training spacing)."""
     from ..core.errors import NeuvolError
 
     s = obj.neuvol
     if not s.source_path:
         raise NeuvolError(f"{obj.name}: no source volume to compress (import one first)")
     path = bpy.path.abspath(s.source_path)
-    if not os.path.isfile(path):
+    sequence = {}
+    if s.source_frames:
+        from ..core.sequence_io import find_frames, parse_frames
+
+        find_frames(path, parse_frames(s.source_frames))  # a missing frame fails here, not in the process
+        sequence = {"frames": s.source_frames, "keyframe_every": s.keyframe_every, "train_every": s.train_every}
+    elif not os.path.isfile(path):
         raise NeuvolError(f"{path}: source volume not found")
-    raw = path.lower().endswith(".raw")
+    ext = Path(path).suffix.lower()
+    raw = ext == ".raw"
     return compress_args(path, output, ratio, time_limit, device, max_bytes=max_bytes,
                          shape=tuple(s.source_dims) if raw else None, dtype=s.source_dtype if raw else "",
-                         grid=s.source_grid if path.lower().endswith(".vdb") else "")
+                         grid=s.source_grid if ext == ".vdb" else "", **sequence)
 
 
 def start_job(obj, ratio: float, time_limit: float, device: str, max_bytes: int) -> tuple[TrainingJob, str]:
@@ -76,7 +84,8 @@ def finish_job(obj, job: TrainingJob) -> None:
     s.asset_bytes = int(result.get("asset_bytes", 0))
     s.original_bytes = float(result.get("original_bytes", s.original_bytes))
     s.train_seconds = float(result.get("train_seconds", 0.0))
-    s.status = (f"{'stopped early' if job.cancelled else 'done'}: {s.psnr_db:.2f} dB, ratio {s.achieved_ratio:.1f}, "
+    frames = f" over {result['frames']} frames ({len(result.get('keyframes', []))} keyframes)" if result.get("frames") else ""
+    s.status = (f"{'stopped early' if job.cancelled else 'done'}: {s.psnr_db:.2f} dB{frames}, ratio {s.achieved_ratio:.1f}, "
                 f"{s.asset_bytes} bytes in {format_seconds(s.train_seconds)}")
     sync_embedding(obj)
     forget_cached(obj)

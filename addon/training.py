@@ -51,10 +51,11 @@ def cli_command(python: str, root: str | os.PathLike, args: list[str], package: 
 
 def compress_args(source: str, output: str, ratio: float, time_limit: float, device: str,
                   max_bytes: int = 0, shape: tuple[int, int, int] | None = None, dtype: str = "",
-                  grid: str = "") -> list[str]:
+                  grid: str = "", frames: str = "", keyframe_every: int = 10, train_every: int = 1) -> list[str]:
     """CLI arguments for one compression run with JSON-lines progress.
 
     The size target is `max_bytes` when it is set (> 0), else `ratio` (the CLI takes one of them).
+    `frames` (A-B[:STEP] text) makes `source` a frame pattern, trained as one sequence asset.
     """
     args = ["compress", source, "-o", output]
     args += ["--max-bytes", str(int(max_bytes))] if max_bytes > 0 else ["--ratio", f"{ratio:g}"]
@@ -65,6 +66,9 @@ def compress_args(source: str, output: str, ratio: float, time_limit: float, dev
         args += ["--dtype", dtype]
     if grid:
         args += ["--grid", grid]
+    if frames:
+        args += ["--frames", frames, "--keyframe-every", str(int(keyframe_every)),
+                 "--train-every", str(int(train_every))]
     return args
 
 
@@ -81,8 +85,11 @@ def parse_event(line: str) -> dict | None:
 
 
 def format_progress(event: dict) -> str:
-    """One status line for a progress event: epoch, PSNR and time left."""
+    """One status line for a progress event: epoch, training frames of a sequence, PSNR (pooled
+    over those frames) and time left."""
     parts = [f"epoch {event.get('epoch', 0)}/{event.get('epochs', 0)}"]
+    if int(event.get("frames", 1) or 1) > 1:
+        parts.append(f"{int(event['frames'])} training frames")
     if event.get("psnr_db") is not None:
         parts.append(f"{float(event['psnr_db']):.1f} dB")
     if event.get("eta_s") is not None:

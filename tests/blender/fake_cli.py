@@ -3,6 +3,8 @@
 It lets the subprocess, progress and cancel plumbing be tested in milliseconds: one progress line
 per "epoch" (EPOCHS of DELAY seconds each), SIGINT/SIGTERM stop early, and it always ends with
 "done" after writing the output file. An input whose name contains "bad" fails like a user error.
+With --frames (A-B or A,B,...) it reports a sequence: training frames in every progress line (every
+--train-every-th), the frame count and keyframes (every --keyframe-every-th and the last) in "done".
 """
 import argparse
 import json
@@ -27,6 +29,10 @@ def main():
     parser.add_argument("--time-limit", type=float)
     parser.add_argument("--device")
     parser.add_argument("--progress")
+    parser.add_argument("--grid")
+    parser.add_argument("--frames")
+    parser.add_argument("--keyframe-every", type=int, default=10)
+    parser.add_argument("--train-every", type=int, default=1)
     parser.add_argument("--epochs", type=int, default=5)
     parser.add_argument("--delay", type=float, default=0.01)
     args = parser.parse_args()
@@ -36,6 +42,10 @@ def main():
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
     print("a stray line that is not JSON", flush=True)
+    frames = _frames(args.frames) if args.frames else [0]
+    keys = frames[::args.keyframe_every] + ([frames[-1]] if (len(frames) - 1) % args.keyframe_every else [])
+    trained = sorted(set(frames[::args.train_every]) | set(keys))
+    sequence = {"frames": len(frames), "keyframes": keys} if args.frames else {}
     done_epochs = 0
     for epoch in range(1, args.epochs + 1):
         if stop:
@@ -44,13 +54,22 @@ def main():
         done_epochs = epoch
         print(json.dumps({"event": "progress", "epoch": epoch, "epochs": args.epochs, "loss": 1.0 / epoch,
                           "psnr_db": 20.0 + epoch, "elapsed_s": epoch * args.delay,
-                          "eta_s": (args.epochs - epoch) * args.delay, "fraction": epoch / args.epochs}), flush=True)
+                          "eta_s": (args.epochs - epoch) * args.delay, "fraction": epoch / args.epochs,
+                          "frames": len(trained)}), flush=True)
     with open(args.output, "wb") as f:
         f.write(b"fake asset")
     print(json.dumps({"event": "done", "psnr_db": 20.0 + done_epochs, "ratio": args.ratio, "asset_bytes": 10,
                       "original_bytes": 1000, "train_seconds": done_epochs * args.delay, "epochs": done_epochs,
-                      "output": args.output, "stopped_early": stop}), flush=True)
+                      "output": args.output, "stopped_early": stop, **sequence}), flush=True)
     return 0
+
+
+def _frames(text: str) -> list[int]:
+    out = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        out.extend(range(int(a), int(b or a) + 1))
+    return out
 
 
 if __name__ == "__main__":
