@@ -101,7 +101,7 @@ def apply_asset_stats(obj, asset, asset_bytes: int) -> None:
 
 
 class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
-    """Import a volume (.raw, .npy, .vdb) or a neural asset (.nvol) as a neural-volume object"""
+    """Import a volume (.raw, .npy, .vdb), a sequence of frames or a neural asset (.nvol) as a neural-volume object"""
 
     bl_idname = "neuvol.import_volume"
     bl_label = "Import Volume"
