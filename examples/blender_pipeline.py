@@ -1,10 +1,13 @@
 """The whole neural-volume pipeline in Blender, headless, with the PyPI `bpy` module:
 
     python examples/blender_pipeline.py [VOLUME.raw] [--out DIR] [--time-limit S] [--ratio R]
+                                        [--sequence PATTERN [--frames A-B]]
 
 import a volume -> compress it (training runs in a subprocess) -> save the .blend with the asset
 next to it and embedded -> render the neural volume from a camera to an Image and an EXR ->
-decode it to a native Volume object -> render that with Cycles.
+decode it to a native Volume object -> render that with Cycles. With --sequence, a VDB sequence
+(e.g. smoke_plume/vdb/smoke_####_64x96x64.vdb) also goes import -> compress -> decode to a
+native Volume sequence that plays in step with the neural object.
 """
 from __future__ import annotations
 
@@ -24,6 +27,8 @@ def main() -> int:
     parser.add_argument("--out", default="out/blender_pipeline")
     parser.add_argument("--time-limit", type=float, default=20.0)
     parser.add_argument("--ratio", type=float, default=10.0)
+    parser.add_argument("--sequence", help="also a VDB frame pattern, e.g. smoke_####_64x96x64.vdb")
+    parser.add_argument("--frames", default="", help="source frames of --sequence, e.g. 0-9 (default: all)")
     args = parser.parse_args()
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -79,8 +84,26 @@ def main() -> int:
     bpy.ops.render.render(write_still=True)
     bpy.ops.wm.save_mainfile()
     print(f"cycles render of the decoded volume: {out / 'cycles.png'}; scene: {out / 'pipeline.blend'}")
+    if args.sequence:
+        sequence_step(bpy, str(Path(args.sequence).resolve()), args.frames, args.ratio, args.time_limit)
+        bpy.ops.wm.save_mainfile()
     neuvol.unregister()
     return 0
+
+
+def sequence_step(bpy, pattern: str, frames: str, ratio: float, time_limit: float) -> None:
+    """A VDB sequence -> one neural object (all frames in one asset) -> a native Volume sequence."""
+    bpy.ops.neuvol.import_volume(filepath=pattern, frames=frames)
+    obj = bpy.context.active_object
+    s = obj.neuvol
+    print(f"imported sequence {obj.name}: {s.source_frame_count} frames ({s.source_frames}), "
+          f"{s.original_bytes / 1024:.0f} KiB; scene frame 1 shows frame {1 + obj['neuvol_frame_offset']:g}")
+    bpy.ops.neuvol.compress(ratio=ratio, time_limit=time_limit)
+    print(f"compressed: {s.status}")
+    bpy.ops.neuvol.decode_to_volume()
+    v = s.decoded.data
+    print(f"decoded to the native Volume sequence {s.decoded.name}: {v.frame_duration} VDB files from "
+          f"{v.filepath}, playing at scene frames {v.frame_start}-{v.frame_start + v.frame_duration - 1}")
 
 
 if __name__ == "__main__":
