@@ -278,7 +278,7 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
 
 
 class NEUVOL_OT_from_volume_object(bpy.types.Operator):
-    """Make a neural-volume object from the active Volume object (its VDB file and active grid)"""
+    """Make a neural-volume object from the active Volume object (its VDB file or sequence, and active grid)"""
 
     bl_idname = "neuvol.from_volume_object"
     bl_label = "Neural Volume from Volume Object"
