@@ -248,7 +248,7 @@ def cmd_decode(args) -> int:
     out = Path(args.output)
     outputs = _decode_outputs(args, asset, out)
     dtype = args.dtype or ("float32" if out.suffix.lower() == ".vdb" else asset.header.get("source", {}).get("dtype", "float32"))
-    write_decoded(asset, outputs, dims, dtype=dtype)
+    write_decoded(asset, outputs, dims, dtype=dtype, sampler=_sampler(asset, args.device))
     record = {"output": str(out), "dims": list(dims), "dtype": dtype}
     if len(outputs) > 1 or outputs[0][1] is not None:
         record["files"] = [str(p) for p, _ in outputs]

@@ -34,12 +34,15 @@ def box_index_to_world(asset: Asset, dims: tuple[int, int, int]) -> np.ndarray:
 
 def write_decoded(asset: Asset, outputs: list[tuple[Path, float | None]], dims: tuple[int, int, int] | None = None,
                   *, dtype: str = "float32", normalised: bool = False, index_to_world: np.ndarray | None = None,
-                  grid_name: str = "density", progress: Callable[[int, int], None] | None = None) -> None:
+                  grid_name: str = "density", sampler=None,
+                  progress: Callable[[int, int], None] | None = None) -> None:
     """Decode the asset at each (file, time) and write the files (.raw, .npy, .vdb).
 
     normalised: values 0..1 over the source's range (what a Blender Principled Volume reads)
     instead of source units. index_to_world: the files' transform; default the asset's box at
-    `dims`. Integer dtypes are rounded and clipped. progress(done, total) runs after each frame.
+    `dims`. Integer dtypes are rounded and clipped. sampler: what evaluates the network
+    (core/backend.PointSampler for --device; default the CPU evaluator), built once for all
+    frames. progress(done, total) runs after each frame.
     """
     dims = tuple(int(d) for d in (dims or asset.dims))
     outputs = [(Path(path), time) for path, time in outputs]
@@ -57,7 +60,8 @@ def write_decoded(asset: Asset, outputs: list[tuple[Path, float | None]], dims: 
                 staging[path.parent] = Path(tempfile.mkdtemp(prefix=".neuvol-decode-", dir=path.parent))
             tmp = staging[path.parent] / path.name
             try:
-                write_volume(tmp, Volume(_values(asset, dims, time, dtype, normalised), to_world), grid_name=grid_name)
+                data = _values(asset, dims, time, dtype, normalised, sampler)
+                write_volume(tmp, Volume(data, to_world), grid_name=grid_name)
             except NeuvolError as e:  # name the target, not the staging folder
                 raise NeuvolError(str(e).replace(str(tmp), str(path))) from None
             staged.append((tmp, path))
@@ -70,8 +74,9 @@ def write_decoded(asset: Asset, outputs: list[tuple[Path, float | None]], dims: 
             shutil.rmtree(folder, ignore_errors=True)
 
 
-def _values(asset: Asset, dims: tuple[int, int, int], time: float | None, dtype: str, normalised: bool) -> np.ndarray:
-    data = decode_normalised(asset, dims, time)
+def _values(asset: Asset, dims: tuple[int, int, int], time: float | None, dtype: str, normalised: bool,
+            sampler) -> np.ndarray:
+    data = decode_normalised(asset, dims, time, sampler)
     if not normalised:
         lo, hi = asset.value_range
         data = data * np.float32(hi - lo) + np.float32(lo)
