@@ -19,6 +19,7 @@ from .objects import active_neural_object, native_volume_object, play_as_sequenc
 from .package import user_dir
 from .placement import unit_index_to_world
 from .properties import BLEND_RELATIVE
+from .renderers import point_sampler
 from .reporting import reports_errors
 from .sequences import plays_natively
 from .storage import has_asset, load_object_asset
@@ -78,7 +79,8 @@ class NEUVOL_OT_decode_to_volume(bpy.types.Operator):
             from ..core.decode_io import write_decoded
 
             path, frames = bpy.path.abspath(self.filepath) if self.filepath else decoded_path(obj), None
-            write_decoded(asset, [(path, None)], dims, normalised=True, index_to_world=unit_index_to_world(dims))
+            write_decoded(asset, [(path, None)], dims, normalised=True, index_to_world=unit_index_to_world(dims),
+                          sampler=point_sampler(asset))
         decoded = self._show(context, obj, path)
         if frames is not None:
             play_as_sequence(decoded.data, frames[0], frames[-1], float(obj.get(OFFSET_KEY, 0.0)))
@@ -108,7 +110,7 @@ class NEUVOL_OT_decode_to_volume(bpy.types.Operator):
         wm.progress_begin(0, len(frames))
         try:
             write_decoded(asset, outputs, dims, normalised=True, index_to_world=unit_index_to_world(dims),
-                          progress=lambda done, total: wm.progress_update(done))
+                          sampler=point_sampler(asset), progress=lambda done, total: wm.progress_update(done))
         finally:
             wm.progress_end()
         return str(outputs[0][0]), frames

@@ -33,7 +33,7 @@ class NeuvolPreferences(bpy.types.AddonPreferences):
     )
     render_device: bpy.props.EnumProperty(
         name="Render Device",
-        description="Where the viewport preview and Render Neural Volume evaluate the network",
+        description="Where the viewport preview, Render Neural Volume and Decode to Volume evaluate the network",
         items=[("auto", "Auto", "The CUDA ray marcher when an NVIDIA GPU and cuda-python are available, else CPU"),
                ("cpu", "CPU", "Always the CPU renderer"),
                ("cuda", "CUDA", "The CUDA ray marcher; an error when it is not available")],

@@ -1,4 +1,5 @@
-"""One core/backend.AssetRenderer per asset and purpose, kept between frames and redraws.
+"""One core/backend.AssetRenderer per asset and purpose, kept between frames and redraws, and the
+point sampler that Decode to Volume uses: both follow the Render Device preference.
 
 Building one uploads the asset to the GPU (or sets up the CPU evaluator), which the viewport
 must not repeat on every view change. The preview and the render operator get separate
@@ -31,6 +32,14 @@ def asset_renderer(asset, purpose: str):
             _renderers.clear()
         r = _renderers[key] = AssetRenderer(asset, device, notify=_print_notice)
     return r
+
+
+def point_sampler(asset):
+    """The point sampler (decode) for the Render Device preference; built per decode, since a
+    decode is one long call and not repeated per redraw."""
+    from ..core.backend import PointSampler
+
+    return PointSampler(asset, render_device(), notify=_print_notice)
 
 
 def clear() -> None:
