@@ -21,7 +21,7 @@ from .errors import NeuvolError
 from .field import Field, check_gradient_method
 from .raymarch import MarchSetup, Rays, march_tile
 from .shading import Material
-from .transfer import TransferFunction, lookup, max_alpha_over
+from .transfer import TransferFunction, max_alpha_over
 
 MODES = ("dvr", "iso")
 
