@@ -88,6 +88,7 @@ def main() -> int:
     ap.add_argument("--time-limit", type=float, default=300.0, help="seconds for the sequence asset and, in total, for the per-frame assets")
     ap.add_argument("--time-encoding", choices=("latent", "direct"), default="latent")
     ap.add_argument("--sampling", choices=("uniform", "density", "adaptive"), default="uniform")
+    ap.add_argument("--loss", choices=("l1", "l2"), default="l1")
     ap.add_argument("--frames", help="a subset of frames (A-B[:STEP]) for a quick check")
     ap.add_argument("--no-per-frame", action="store_true", help="skip the per-frame assets (half the run time)")
     ap.add_argument("--seed", type=int, default=0)
@@ -103,7 +104,7 @@ def main() -> int:
           f"bytes ({dense} as dense boxes), budget {budget} bytes (1:{args.ratio:g})", file=sys.stderr)
 
     settings = CompressSettings(ratio=args.ratio, time_limit=args.time_limit, seed=args.seed,
-                                sampling=args.sampling, keyframe_every=args.keyframe_every,
+                                sampling=args.sampling, loss=args.loss, keyframe_every=args.keyframe_every,
                                 train_every=args.train_every,
                                 network=NetworkConfig(time_encoding=args.time_encoding))
     last = [0.0]
