@@ -86,7 +86,7 @@ def main() -> int:
     ap.add_argument("--keyframe-every", type=int, default=10)
     ap.add_argument("--train-every", type=int, default=2)
     ap.add_argument("--time-limit", type=float, default=300.0, help="seconds for the sequence asset and, in total, for the per-frame assets")
-    ap.add_argument("--time-encoding", choices=("latent", "direct"), default="latent")
+    ap.add_argument("--time-encoding", choices=("latent", "direct"), default="direct")
     ap.add_argument("--sampling", choices=("uniform", "density", "adaptive"), default="uniform")
     ap.add_argument("--loss", choices=("l1", "l2"), default="l1")
     ap.add_argument("--frames", help="a subset of frames (A-B[:STEP]) for a quick check")

@@ -95,7 +95,7 @@ def cmd_compress(args) -> int:
         volume = _read_sequence(args.input, args)
     network = NetworkConfig(channels=args.channels, hidden_layers=args.layers,
                             latent_features=args.latent_features, activation=args.activation,
-                            time_encoding=(args.time_encoding or "latent") if sequence else "none")
+                            time_encoding=(args.time_encoding or "direct") if sequence else "none")
     settings = CompressSettings(ratio=args.ratio, max_bytes=args.max_bytes, network=network,
                                 epochs=args.epochs, time_limit=args.time_limit, lr=args.lr, loss=args.loss,
                                 sampling=args.sampling, seed=args.seed, device=args.device,
@@ -380,7 +380,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--keyframe-every", type=int, help="a latent grid every K-th frame, and at the last (default 10)")
     t.add_argument("--train-every", type=int, help="train on every N-th frame and the keyframes (default 1: all)")
     t.add_argument("--time-encoding", choices=("latent", "direct"),
-                   help="latent: keyframe grids only (default); direct: time also as a network input")
+                   help="direct (default): keyframe grids plus time as a network input; latent: keyframe grids only")
     _volume_args(c)
     c.set_defaults(func=cmd_compress)
 

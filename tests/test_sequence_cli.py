@@ -37,7 +37,7 @@ def test_compress_counts_every_source_frame_and_keeps_frame_numbers(plume, share
     assert info["sequence"]["frames"] == [20, 21, 22, 23, 24] and info["sequence"]["trained"] == [20, 22, 24]
     assert info["original_bytes"] == sum(f.nbytes for f in frames)
     assert info["ratio"] >= 40
-    assert info["network"]["time_encoding"] == "latent"
+    assert info["network"]["time_encoding"] == "direct"
 
 
 def test_evaluate_a_pattern_gives_every_frame_and_the_pooled_psnr(plume, shared_data, capsys):
