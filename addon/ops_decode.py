@@ -9,12 +9,11 @@ to the last keyframe) timed so that each scene frame shows the frame the neural 
 """
 from __future__ import annotations
 
-import math
 import os
 
 import bpy
 
-from .frames import OFFSET_KEY
+from .frames import OFFSET_KEY, whole_frames
 from .objects import active_neural_object, native_volume_object, play_as_sequence
 from .package import user_dir
 from .placement import unit_index_to_world
@@ -79,8 +78,12 @@ class NEUVOL_OT_decode_to_volume(bpy.types.Operator):
             from ..core.decode_io import write_decoded
 
             path, frames = bpy.path.abspath(self.filepath) if self.filepath else decoded_path(obj), None
-            write_decoded(asset, [(path, None)], dims, normalised=True, index_to_world=unit_index_to_world(dims),
-                          sampler=point_sampler(asset))
+            sampler = point_sampler(asset)
+            try:
+                write_decoded(asset, [(path, None)], dims, normalised=True, index_to_world=unit_index_to_world(dims),
+                              sampler=sampler)
+            finally:
+                sampler.close()
         decoded = self._show(context, obj, path)
         if frames is not None:
             play_as_sequence(decoded.data, frames[0], frames[-1], float(obj.get(OFFSET_KEY, 0.0)))
@@ -104,14 +107,16 @@ class NEUVOL_OT_decode_to_volume(bpy.types.Operator):
                               f"the extension (name_####.vdb)")
         if not self.filepath:
             os.makedirs(os.path.dirname(text), exist_ok=True)
-        frames = list(range(math.ceil(asset.keyframes[0]), math.floor(asset.keyframes[-1]) + 1))
+        frames = whole_frames(asset)
         outputs = [(pattern.path(n), float(n)) for n in frames]
         wm = context.window_manager
         wm.progress_begin(0, len(frames))
+        sampler = point_sampler(asset)
         try:
             write_decoded(asset, outputs, dims, normalised=True, index_to_world=unit_index_to_world(dims),
-                          sampler=point_sampler(asset), progress=lambda done, total: wm.progress_update(done))
+                          sampler=sampler, progress=lambda done, total: wm.progress_update(done))
         finally:
+            sampler.close()
             wm.progress_end()
         return str(outputs[0][0]), frames
 

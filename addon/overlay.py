@@ -57,15 +57,25 @@ class Preview:
         self.thread.start()
 
     def _run(self, job, cancel) -> None:
-        rgba = job(lambda: not cancel.is_set())
+        try:
+            rgba = job(lambda: not cancel.is_set())
+        except Exception as e:  # noqa: BLE001 - on a worker thread nobody else would see it
+            from .renderers import notice_once
+
+            notice_once(f"viewport preview failed: {e}")
+            self.level = len(SCALES)  # no more passes until the view or the object changes
+            return
         if rgba is not None and not cancel.is_set():
             self.rgba = rgba
             self.serial += 1
 
 
 def view_key(region, region_3d, obj) -> tuple:
+    from .frames import OFFSET_KEY
+
     return (region.width, region.height, tuple(map(tuple, region_3d.view_matrix)),
-            tuple(map(tuple, region_3d.window_matrix)), tuple(map(tuple, obj.matrix_world)), _generation[0])
+            tuple(map(tuple, region_3d.window_matrix)), tuple(map(tuple, obj.matrix_world)), _generation[0],
+            float(obj.get(OFFSET_KEY, 0.0)))
 
 
 def make_render_job(obj, region, region_3d):

@@ -3,20 +3,32 @@ point sampler that Decode to Volume uses: both follow the Render Device preferen
 
 Building one uploads the asset to the GPU (or sets up the CPU evaluator), which the viewport
 must not repeat on every view change. The preview and the render operator get separate
-renderers because the preview renders on a worker thread and a renderer's buffers are not
-shared between threads. A device notice (e.g. "rendering on the CPU (no NVIDIA driver ...)") is
-printed to the console once per renderer.
+renderers so a long preview pass never holds up an F12-style render; each renderer serialises
+its own calls (several viewports preview one object from their worker threads). Device notices
+(e.g. "rendering on the CPU (no NVIDIA driver ...)") go to the console, each text once per
+session, however many assets and decodes meet it.
 """
 from __future__ import annotations
+
+import threading
 
 from .preferences import render_device
 
 _renderers: dict[tuple[str, str, int], object] = {}
+_said: set[str] = set()
 MAX_KEPT = 8
 
 
-def _print_notice(message: str) -> None:
-    print(f"neuvol: {message}")
+def notice_once(message: str) -> None:
+    if message not in _said:
+        _said.add(message)
+        print(f"neuvol: {message}")
+
+
+def _release(renderers: list) -> None:
+    """Free evicted renderers' GPU memory off the UI thread: close() waits for a pass in progress."""
+    if renderers:
+        threading.Thread(target=lambda: [r.close() for r in renderers], daemon=True).start()
 
 
 def asset_renderer(asset, purpose: str):
@@ -29,18 +41,20 @@ def asset_renderer(asset, purpose: str):
     r = _renderers.get(key)
     if r is None or r.asset is not asset:
         if len(_renderers) >= MAX_KEPT:
-            _renderers.clear()
-        r = _renderers[key] = AssetRenderer(asset, device, notify=_print_notice)
+            clear()
+        r = _renderers[key] = AssetRenderer(asset, device, notify=notice_once)
     return r
 
 
 def point_sampler(asset):
     """The point sampler (decode) for the Render Device preference; built per decode, since a
-    decode is one long call and not repeated per redraw."""
+    decode is one long call and not repeated per redraw. Close it after use."""
     from ..core.backend import PointSampler
 
-    return PointSampler(asset, render_device(), notify=_print_notice)
+    return PointSampler(asset, render_device(), notify=notice_once)
 
 
 def clear() -> None:
+    evicted = list(_renderers.values())
     _renderers.clear()
+    _release(evicted)

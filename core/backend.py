@@ -1,15 +1,21 @@
 """Choosing where an asset is evaluated: the CUDA kernels when a GPU is usable, else the CPU.
 
-One rule for every consumer (`neuvol render/decode/evaluate`, the Blender render and preview):
-`device="cpu"` never touches CUDA; `"cuda"` insists and fails with the one-line reason; `"auto"`
-takes the GPU when `cuda_status()` says it is usable and otherwise falls back with that reason.
-A kernel NVRTC rejects also falls back (under "auto"), with the compiler log, because a broken
-GPU path must never stop a user from getting their volume or image. Kernels compile on first
-use, so the fallback happens at that call, not at construction. How a notice is shown is the
-caller's business (stderr for the CLI, the status bar in Blender): it passes `notify`.
+One rule for every consumer (`neuvol render/decode/evaluate`, the Blender render, preview and
+decode): `device="cpu"` never touches CUDA; `"cuda"` insists and fails with the one-line reason;
+`"auto"` takes the GPU when `cuda_status()` says it is usable and otherwise falls back with that
+reason. Under "auto" anything that stops the GPU path later also falls back, for good, with one
+notice: a kernel NVRTC rejects (with the compiler log), a network too large for the TensorCore
+kernel, a driver error such as running out of GPU memory. A broken GPU path must never stop a
+user from getting their volume or image. Kernels compile on first use, so that fallback happens
+at that call, not at construction. How a notice is shown is the caller's business (stderr for
+the CLI, the console in Blender): it passes `notify`.
+
+Each object serialises its calls with a lock: the GPU objects reuse their device buffers between
+calls, and Blender renders previews of one object from several viewports' worker threads.
 """
 from __future__ import annotations
 
+import threading
 from typing import Callable
 
 import numpy as np
@@ -36,35 +42,63 @@ def cuda_wanted(device: str, notify: Notify = _quiet, what: str = "evaluating") 
     ok, why = cuda_status()
     if not ok:
         if device == "cuda":
-            raise NeuvolError(f"--device cuda: {why}")
+            raise NeuvolError(f"CUDA device requested but not usable: {why}")
         notify(f"{what} on the CPU ({why})")
     return ok
 
 
+def _gpu_failure(e: Exception) -> tuple[str, str] | None:
+    """(one-line reason, log) for an exception that means "this GPU path cannot do it", else None."""
+    from .cuda_backend import CudaCompileError, CudaUnavailable
+
+    if isinstance(e, CudaCompileError):
+        return f"CUDA kernel did not compile: {e}", e.log
+    if isinstance(e, (CudaUnavailable, NeuvolError, RuntimeError)):
+        return f"CUDA failed: {e}", ""
+    return None
+
+
 class _Fallback:
-    """The GPU object until a kernel fails to compile, then (under "auto") the CPU for good."""
+    """The GPU object until the GPU path fails, then (under "auto") the CPU for good."""
 
     what = "evaluating"
 
     def __init__(self, asset, device: str, notify: Notify):
         self.asset, self.device, self.notify = asset, device, notify
-        self.gpu = self._make_gpu() if cuda_wanted(device, notify, self.what) else None
+        self.lock = threading.RLock()  # close() also runs inside a failing call
+        self.gpu = None
+        if cuda_wanted(device, notify, self.what):
+            self.gpu = self._try_gpu(lambda _: self._make_gpu())
 
     @property
     def backend(self) -> str:
         return "cpu" if self.gpu is None else "cuda"
 
     def _try_gpu(self, call: Callable):
-        from .cuda_backend import CudaCompileError
-
+        """call(gpu), or None after switching to the CPU when the GPU path fails under "auto"."""
         try:
             return call(self.gpu)
-        except CudaCompileError as e:
+        except Exception as e:  # noqa: BLE001 - sorted by _gpu_failure, anything else re-raised
+            failure = _gpu_failure(e)
+            if failure is None:
+                raise
+            reason, log = failure
             if self.device == "cuda":
-                raise NeuvolError(f"--device cuda: {e}\n{e.log}") from None
-            self.notify(f"CUDA kernel did not compile, {self.what} on the CPU: {e}\n{e.log}")
-            self.gpu = None
+                raise NeuvolError(reason + (f"\n{log}" if log else "")) from None
+            self.notify(f"{reason}; {self.what} on the CPU" + (f"\n{log}" if log else ""))
+            self.close()
             return None
+
+    def close(self) -> None:
+        """Free the GPU's memory now (it is not garbage collected); the CPU path stays usable.
+        Waits for a call in progress on another thread."""
+        with self.lock:
+            if self.gpu is not None:
+                gpu, self.gpu = self.gpu, None
+                try:
+                    gpu.close()
+                except Exception:  # noqa: BLE001 - a dead context has nothing left to free
+                    pass
 
 
 class PointSampler(_Fallback):
@@ -83,11 +117,12 @@ class PointSampler(_Fallback):
         return CudaEvaluator(self.asset)
 
     def sample(self, u: np.ndarray, time: float | None = None) -> np.ndarray:
-        if self.gpu is not None:
-            out = self._try_gpu(lambda g: g.sample(u, time))
-            if out is not None:
-                return out
-        return self.cpu.sample(u, time)
+        with self.lock:
+            if self.gpu is not None:
+                out = self._try_gpu(lambda g: g.sample(u, time))
+                if out is not None:
+                    return out
+            return self.cpu.sample(u, time)
 
 
 class AssetRenderer(_Fallback):
@@ -114,11 +149,12 @@ class AssetRenderer(_Fallback):
 
     def render(self, camera, tf, settings=None, box_to_world=None, time: float | None = None, progress=None):
         """RenderResult; `progress` (CPU only: the GPU frame is one launch) as in core/render.render."""
-        if self.gpu is not None:
-            out = self._try_gpu(lambda g: g.render(camera, tf, settings, box_to_world, time))
-            if out is not None:
-                return out
-        from .render import render
+        with self.lock:
+            if self.gpu is not None:
+                out = self._try_gpu(lambda g: g.render(camera, tf, settings, box_to_world, time))
+                if out is not None:
+                    return out
+            from .render import render
 
-        box = np.eye(4) if box_to_world is None else box_to_world
-        return render(self.field(time), camera, tf, settings, box, progress)
+            box = np.eye(4) if box_to_world is None else box_to_world
+            return render(self.field(time), camera, tf, settings, box, progress)

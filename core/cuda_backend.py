@@ -623,6 +623,17 @@ class CudaDevice:
         return float(np.median(times))
 
 
+_DEVICES: dict[int, "CudaDevice"] = {}
+
+
+def shared_device(ordinal: int = 0) -> "CudaDevice":
+    """The process's one CudaDevice per GPU, so every renderer and sampler shares its loaded
+    modules instead of loading (and, without a disk cache, compiling) them again."""
+    if ordinal not in _DEVICES:
+        _DEVICES[ordinal] = CudaDevice(ordinal)
+    return _DEVICES[ordinal]
+
+
 # --------------------------------------------------------------------------------------------
 # An asset on the device
 
@@ -648,6 +659,23 @@ class CudaAsset:
             self.textures.append(objs or [0])
         self._blob: DeviceBuffer | None = None
         self.affine = device.alloc(max(4 * f, 4) * 4)
+
+    def close(self) -> None:
+        """Release the textures, their arrays and the buffers now (GPU memory is not garbage
+        collected with the Python objects)."""
+        drv = _drv()
+        self.device.make_current()
+        for objs in self.textures:
+            for obj in objs:
+                if obj:
+                    drv.cuTexObjectDestroy(obj)
+        for arr in self._arrays:
+            drv.cuArrayDestroy(arr)
+        self.textures, self._arrays = [], []
+        for b in (self._blob, self.affine):
+            if b is not None:
+                b.free()
+        self._blob = None
 
     def variant(self, kernel: str, gradient: str = "none", render_mode: str = "dvr") -> KernelVariant:
         return variant_for(self.asset.config, kernel, gradient, render_mode, self.fp32_accum)
@@ -678,9 +706,12 @@ class CudaEvaluator:
     """Point sampling on the GPU: the counterpart of core/evaluator.Evaluator."""
 
     def __init__(self, asset, device: CudaDevice | None = None, fp32_accum: bool = True):
-        self.device = device or CudaDevice()
+        self.device = device or shared_device()
         self.dasset = CudaAsset(self.device, asset, fp32_accum)
         self.asset = asset
+
+    def close(self) -> None:
+        self.dasset.close()
 
     def launch_sample(self, positions: DeviceBuffer, n: int, density: DeviceBuffer, gradient: DeviceBuffer | None = None,
                       method: str = "none", time: float | None = None) -> None:
@@ -731,11 +762,18 @@ class CudaRenderer:
     """The fused ray marcher for one asset (docs/rendering.md; core/render.render is the reference)."""
 
     def __init__(self, asset, device: CudaDevice | None = None, fp32_accum: bool = True):
-        self.device = device or CudaDevice()
+        self.device = device or shared_device()
         self.dasset = CudaAsset(self.device, asset, fp32_accum)
         self.asset = asset
         self._frame: dict = {}
         self.last_ms = 0.0
+
+    def close(self) -> None:
+        self.device.make_current()
+        for b in self._frame.values():
+            b.free()
+        self._frame.clear()
+        self.dasset.close()
 
     def prepare(self, camera, tf, settings=None, box_to_world=None, time: float | None = None):
         """Upload everything one frame needs; returns a launch closure (reused for timing)."""

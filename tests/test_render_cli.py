@@ -101,7 +101,7 @@ def test_device_choice_falls_back_to_the_cpu_with_a_reason(tmp_path, capsys, mon
     assert run(["render", str(asset), "-o", str(out), "--width", "8", "--height", "8"]) == 0
     assert "rendering on the CPU (no NVIDIA driver: libcuda.so not found)" in capsys.readouterr().err
     assert out.exists()
-    with pytest.raises(NeuvolError, match="--device cuda: no NVIDIA driver"):
+    with pytest.raises(NeuvolError, match="CUDA device requested but not usable: no NVIDIA driver"):
         run(["render", str(asset), "-o", str(tmp_path / "b.png"), "--device", "cuda"])
     assert run(["render", str(asset), "-o", str(tmp_path / "c.png"), "--device", "cpu", "--width", "8",
                 "--height", "8"]) == 0

@@ -215,7 +215,7 @@ def test_render_device_preference_picks_the_backend(blank, fuel_asset, monkeypat
     assert r.backend == "cpu" and renderers.asset_renderer(asset, "render") is r
     prefs.render_device = "cuda"
     try:
-        with pytest.raises(RuntimeError, match="--device cuda: no NVIDIA driver"):
+        with pytest.raises(RuntimeError, match="CUDA device requested but not usable: no NVIDIA driver"):
             bpy.ops.neuvol.render()
     finally:
         prefs.render_device = "auto"
