@@ -9,6 +9,8 @@ native VDB sequence does.
 """
 from __future__ import annotations
 
+import math
+
 import bpy
 
 from .storage import has_asset, load_object_asset
@@ -40,6 +42,41 @@ def _has_sequence(scene) -> bool:
     return False
 
 
+def whole_frames(asset) -> list[int]:
+    """The source frames a decoded native sequence holds: every whole frame in the asset's range."""
+    return list(range(math.ceil(asset.keyframes[0]), math.floor(asset.keyframes[-1]) + 1))
+
+
+def sync_decoded(obj) -> bool:
+    """Re-time the object's decoded native sequence to its current frame offset, so editing the
+    offset moves both; True when it changed something."""
+    from .sequences import native_timing
+
+    decoded = obj.neuvol.decoded
+    if decoded is None or decoded.type != "VOLUME" or not decoded.data.is_sequence or not has_asset(obj):
+        return False
+    frames = whole_frames(load_object_asset(obj))
+    want = native_timing(frames[0], frames[-1], float(obj.get(OFFSET_KEY, 0.0)))
+    v = decoded.data
+    if (v.frame_start, v.frame_offset, v.frame_duration) == want:
+        return False
+    v.frame_start, v.frame_offset, v.frame_duration = want
+    return True
+
+
+@bpy.app.handlers.persistent
+def on_depsgraph_update(scene, *_args) -> None:
+    """depsgraph_update_post: an edited Frame Offset re-times the decoded sequence (the preview
+    sees the offset through its view key)."""
+    for obj in scene.objects:
+        s = getattr(obj, "neuvol", None)
+        if s is not None and s.is_neural and s.decoded is not None:
+            try:
+                sync_decoded(obj)
+            except Exception:  # noqa: BLE001 - a broken asset is reported where it is used
+                continue
+
+
 @bpy.app.handlers.persistent
 def on_frame_change(scene, *_args) -> None:
     """frame_change_post: previews of sequence objects restart at the new time."""
@@ -49,11 +86,16 @@ def on_frame_change(scene, *_args) -> None:
         overlay.invalidate()
 
 
+HANDLERS = (("frame_change_post", on_frame_change), ("depsgraph_update_post", on_depsgraph_update))
+
+
 def register_handlers() -> None:
-    if on_frame_change not in bpy.app.handlers.frame_change_post:
-        bpy.app.handlers.frame_change_post.append(on_frame_change)
+    for name, fn in HANDLERS:
+        if fn not in getattr(bpy.app.handlers, name):
+            getattr(bpy.app.handlers, name).append(fn)
 
 
 def unregister_handlers() -> None:
-    if on_frame_change in bpy.app.handlers.frame_change_post:
-        bpy.app.handlers.frame_change_post.remove(on_frame_change)
+    for name, fn in HANDLERS:
+        if fn in getattr(bpy.app.handlers, name):
+            getattr(bpy.app.handlers, name).remove(fn)

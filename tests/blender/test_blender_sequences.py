@@ -7,6 +7,7 @@ from __future__ import annotations
 import shutil
 import sys
 import time
+import types
 from pathlib import Path
 
 import numpy as np
@@ -242,3 +243,16 @@ def test_compress_then_decode_to_a_native_sequence_in_step(blank, smoke_dir, tmp
     for f in range(-5, 4):
         blank.scene.frame_set(f)
         assert native_frame(decoded) == frames.object_time(obj)
+    # editing the offset re-times the decoded sequence and restarts the preview
+    key_before = addon_module("overlay").view_key(types.SimpleNamespace(width=4, height=4), _Region3D(), obj)
+    obj[frames.OFFSET_KEY] = -1.0
+    obj.update_tag()  # what editing the field in the panel does
+    blank.view_layer.update()
+    assert addon_module("overlay").view_key(types.SimpleNamespace(width=4, height=4), _Region3D(), obj) != key_before
+    for f in range(-2, 7):
+        blank.scene.frame_set(f)
+        assert native_frame(decoded) == frames.object_time(obj)
+
+
+class _Region3D:
+    view_matrix = window_matrix = ((1.0, 0.0), (0.0, 1.0))
