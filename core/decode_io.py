@@ -51,13 +51,18 @@ def write_decoded(asset: Asset, outputs: list[tuple[Path, float | None]], dims: 
             raise NeuvolError(f"{path}: unknown volume file extension '{path.suffix}' (known: .raw, .npy, .vdb)")
         if not path.parent.is_dir():
             raise NeuvolError(f"{path}: directory {path.parent} does not exist")
+        if path.is_dir():
+            raise NeuvolError(f"{path}: is a directory, not a volume file")
     to_world = box_index_to_world(asset, dims) if index_to_world is None else np.asarray(index_to_world)
     staging: dict[Path, Path] = {}
     staged: list[tuple[Path, Path]] = []
     try:
         for i, (path, time) in enumerate(outputs):
             if path.parent not in staging:
-                staging[path.parent] = Path(tempfile.mkdtemp(prefix=".neuvol-decode-", dir=path.parent))
+                try:
+                    staging[path.parent] = Path(tempfile.mkdtemp(prefix=".neuvol-decode-", dir=path.parent))
+                except OSError as e:
+                    raise NeuvolError(f"{path}: cannot write into {path.parent} ({e.strerror})") from None
             tmp = staging[path.parent] / path.name
             try:
                 data = _values(asset, dims, time, dtype, normalised, sampler)
@@ -68,7 +73,10 @@ def write_decoded(asset: Asset, outputs: list[tuple[Path, float | None]], dims: 
             if progress is not None:
                 progress(i + 1, len(outputs))
         for tmp, path in staged:
-            os.replace(tmp, path)
+            try:
+                os.replace(tmp, path)
+            except OSError as e:
+                raise NeuvolError(f"{path}: cannot replace it ({e.strerror})") from None
     finally:
         for folder in staging.values():
             shutil.rmtree(folder, ignore_errors=True)

@@ -93,3 +93,13 @@ def test_write_decoded_writes_every_frame_or_none(tmp_path, monkeypatch):
     assert [p.read_bytes() for p, _ in outputs] == before  # nothing was replaced
     assert sorted(p.name for p in tmp_path.iterdir()) == [p.name for p, _ in outputs]  # no staging left
 
+
+    monkeypatch.setattr(decode_io, "write_volume", real)
+    (tmp_path / "taken.vdb").mkdir()
+    with pytest.raises(NeuvolError, match=r"taken\.vdb: is a directory"):
+        write_decoded(asset, [(tmp_path / "taken.vdb", 0.0)])
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    monkeypatch.setattr(decode_io.tempfile, "mkdtemp", lambda **_: (_ for _ in ()).throw(PermissionError(13, "Permission denied")))
+    with pytest.raises(NeuvolError, match=r"f\.vdb: cannot write into .*locked \(Permission denied\)"):
+        write_decoded(asset, [(locked / "f.vdb", 0.0)])
