@@ -300,17 +300,19 @@ def read_sequence(
         ref = np.asarray(box[1], dtype=np.float64)
     offsets = [_lattice_offset(ref, v, n, listed[0][0] if box is None else None) for (n, _), v in zip(listed, vols)]
     if box is None:
-        dims, to_world, offsets = _union_box(ref, offsets, [v.dims for v in vols])
+        dims, to_world, offsets = _union_box(ref, offsets, [v.dims for v in vols], name)
     else:
         dims = tuple(int(d) for d in box[0])
         to_world = ref.copy()
         for (n, path), o, v in zip(listed, offsets, vols):
-            if np.any(o < 0) or np.any(o + np.array(v.dims) > np.array(dims)):
+            if min(v.dims) > 0 and (np.any(o < 0) or np.any(o + np.array(v.dims) > np.array(dims))):
                 raise NeuvolError(f"{path}: frame {n} lies outside the asset's box "
                                   f"({'x'.join(map(str, dims))} voxels)")
     x, y, z = dims
     data = np.zeros((len(vols), z, y, x), dtype=first.data.dtype)
     for t, (o, v) in enumerate(zip(offsets, vols)):
+        if min(v.dims) == 0:
+            continue
         (ox, oy, oz), (vx, vy, vz) = o, v.dims
         data[t, oz:oz + vz, oy:oy + vy, ox:ox + vx] = v.data
     return VolumeSequence(data, [n for n, _ in listed], to_world, name, first.grid_name,
@@ -363,13 +365,15 @@ def scan_sequence(
         offsets.append(_lattice_offset(ref, v, n, listed[0][0]))
         dims.append(v.dims)
         nbytes.append(v.nbytes)
-    box_dims, to_world, _ = _union_box(ref, offsets, dims)
+    box_dims, to_world, _ = _union_box(ref, offsets, dims, name)
     return SequenceBox([n for n, _ in listed], box_dims, to_world, name, first.grid_name, first.data.dtype, nbytes)
 
 
 def _read_frame(n: int, path: Path, shape, dtype, byteorder: str, grid: str | None) -> Volume:
+    """A frame; an empty VDB frame (a smoke cache before its emitter starts) is 0x0x0, which the
+    union box skips and the sequence holds as zeros."""
     try:
-        return read_volume(path, shape=shape, dtype=dtype, byteorder=byteorder, grid=grid)
+        return read_volume(path, shape=shape, dtype=dtype, byteorder=byteorder, grid=grid, allow_empty=True)
     except NeuvolError as e:
         raise NeuvolError(f"frame {n}: {e}") from None
 
@@ -379,11 +383,15 @@ def _check_dtype(v: Volume, first_frame: int, first_dtype: np.dtype) -> None:
         raise NeuvolError(f"{v.source}: voxel type {v.data.dtype} differs from frame {first_frame}'s {first_dtype}")
 
 
-def _union_box(ref: np.ndarray, offsets: list[np.ndarray], dims: list[tuple[int, int, int]]
+def _union_box(ref: np.ndarray, offsets: list[np.ndarray], dims: list[tuple[int, int, int]], name: str
                ) -> tuple[tuple[int, int, int], np.ndarray, list[np.ndarray]]:
-    """(dims, index_to_world, each frame's offset in it) of the union of frame boxes on `ref`'s lattice."""
-    lo = np.min(offsets, axis=0)
-    hi = np.max([o + np.array(d) for o, d in zip(offsets, dims)], axis=0)
+    """(dims, index_to_world, each frame's offset in it) of the union of frame boxes on `ref`'s
+    lattice; empty (0x0x0) frames take no part."""
+    boxes = [(o, np.array(d)) for o, d in zip(offsets, dims) if min(d) > 0]
+    if not boxes:
+        raise NeuvolError(f"{name}: every frame is empty (no active voxels)")
+    lo = np.min([o for o, _ in boxes], axis=0)
+    hi = np.max([o + d for o, d in boxes], axis=0)
     to_world = ref.copy()
     to_world[:3, 3] = ref[:3, :3] @ lo + ref[:3, 3]
     return tuple(int(d) for d in hi - lo), to_world, [o - lo for o in offsets]

@@ -109,13 +109,15 @@ def read_volume(
     byteorder: str = "little",
     grid: str | None = None,
     voxel_size: float | Sequence[float] | None = None,
+    allow_empty: bool = False,
 ) -> Volume:
     """Load a volume file, checked, into a `Volume` in its source dtype.
 
     shape is (X, Y, Z) and, with dtype and byteorder, only applies to .raw (where it overrides
     the name); grid only to .vdb; voxel_size (scalar or per axis) only to .raw/.npy, whose
     index_to_world is then diag(voxel_size) (voxel (0, 0, 0)'s centre at the origin). A .vdb
-    keeps its own transform.
+    keeps its own transform. allow_empty: a VDB grid without active voxels gives a 0x0x0 volume
+    (with its transform) instead of an error, for sequence frames before anything is emitted.
     """
     p = Path(path)
     if not p.exists():
@@ -137,7 +139,7 @@ def read_volume(
         raise NeuvolError(f"{p}: voxel_size= does not apply to .vdb files (they carry their own transform)")
 
     if ext == ".vdb":
-        volume = _read_vdb(p, grid)
+        volume = _read_vdb(p, grid, allow_empty)
     else:
         data = _read_raw(p, shape, dtype, byteorder) if ext == ".raw" else _read_npy(p)
         volume = Volume(data=data, index_to_world=_scale_matrix(p, voxel_size), source=str(p),
@@ -301,7 +303,7 @@ def _grid_kind(vdb: ModuleType, grid) -> np.dtype | None:
     return None
 
 
-def _read_vdb(p: Path, grid_name: str | None) -> Volume:
+def _read_vdb(p: Path, grid_name: str | None, allow_empty: bool = False) -> Volume:
     vdb = import_openvdb()
     _check_vdb_layout(p)
     try:
@@ -331,11 +333,14 @@ def _read_vdb(p: Path, grid_name: str | None) -> Volume:
         grid = vdb.read(str(p), chosen.name)
     except Exception as exc:
         raise NeuvolError(f"{p}: unreadable VDB grid '{chosen.name}' ({_one_line(exc)})") from None
-    if grid.activeVoxelCount() == 0:
+    if grid.activeVoxelCount() == 0 and not allow_empty:
         raise NeuvolError(f"{p}: grid '{grid.name}' is empty (no active voxels)")
     if not grid.transform.isLinear:
         raise NeuvolError(f"{p}: grid '{grid.name}' has a non-linear (frustum) transform; "
                           f"only linear transforms are supported")
+    if grid.activeVoxelCount() == 0:  # a sequence frame before the emitter starts: no voxels at all
+        return Volume(data=np.zeros((0, 0, 0), dtype=_grid_kind(vdb, grid)),
+                      index_to_world=_vdb_index_to_world(grid), source=str(p), grid_name=grid.name)
     return Volume(data=_dense_active_box(grid, _grid_kind(vdb, grid)),
                   index_to_world=_vdb_index_to_world(grid), source=str(p), grid_name=grid.name)
 

@@ -124,3 +124,28 @@ def test_smoke_frames_land_where_their_own_files_put_them(shared_data):
         assert np.array_equal(place_in_box(one, seq.dims, seq.index_to_world).data, seq.data[i])
     assert seq.nbytes == sum(read_volume(p).nbytes for p in seq.paths)
     assert seq.dims[1] > read_volume(seq.paths[0]).dims[1]  # the plume grows: frame 0's box is smaller
+
+
+def test_empty_frames_are_zeros_and_take_no_part_in_the_box(shared_data, tmp_path):
+    """A smoke cache starts with empty frames (nothing emitted yet): they read as zeros in the
+    union of the other frames' boxes and count 0 source bytes; a sequence of only empty frames is
+    an error, and so is an empty single volume."""
+    import shutil
+
+    from neuvol.core.volume import Volume
+
+    for n in (20, 21):
+        shutil.copy(shared_data / SMOKE.replace("####", f"{n:04d}"), tmp_path / f"s_{n:04d}.vdb")
+    frame = read_volume(tmp_path / "s_0020.vdb")
+    write_volume(tmp_path / "s_0019.vdb", Volume(np.zeros((4, 4, 4), np.float32), frame.index_to_world))
+    both = read_sequence(tmp_path / "s_####.vdb", frames=[20, 21])
+    seq = read_sequence(tmp_path / "s_####.vdb")
+    assert seq.frames == [19, 20, 21] and seq.dims == both.dims and seq.frame_bytes[0] == 0
+    assert not seq.data[0].any() and np.array_equal(seq.data[1:], both.data)
+    np.testing.assert_allclose(seq.index_to_world, both.index_to_world)
+    with pytest.raises(NeuvolError, match="s_0019.vdb: grid 'density' is empty"):
+        read_volume(tmp_path / "s_0019.vdb")
+    shutil.copy(tmp_path / "s_0019.vdb", tmp_path / "e_0001.vdb")
+    shutil.copy(tmp_path / "s_0019.vdb", tmp_path / "e_0002.vdb")
+    with pytest.raises(NeuvolError, match=r"e_####\.vdb: every frame is empty"):
+        read_sequence(tmp_path / "e_####.vdb")
