@@ -65,10 +65,12 @@ def main():
 
 
 def _frames(text: str) -> list[int]:
+    """'A-B[:STEP]' parts separated by commas (what format_frames writes; non-negative frames)."""
     out = []
     for part in text.split(","):
-        a, _, b = part.partition("-")
-        out.extend(range(int(a), int(b or a) + 1))
+        span, _, step = part.partition(":")
+        a, _, b = span.partition("-")
+        out.extend(range(int(a), int(b or a) + 1, int(step or 1)))
     return out
 
 
