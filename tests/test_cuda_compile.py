@@ -27,12 +27,15 @@ def _private_cache(tmp_path_factory, monkeypatch):
 
 def _representative() -> list[cb.KernelVariant]:
     """Every shape and activation, both gradient methods, both render modes and accumulations,
-    with the widest network only in its hardest variant (iso + adjoint) to keep the run short."""
+    with the widest network only in its hardest variants (adjoint, iso and DVR) to keep the run
+    short."""
     out = []
     for i, (c, layers) in enumerate(cb.CHECK_SHAPES):
         act = cb.ACTIVATIONS[i % len(cb.ACTIVATIONS)]
         out.append(cb.fitted(cb.KernelVariant("render", c, layers, 16, act, "adjoint", "iso")))
-        if c < 96:
+        if c >= 96:  # DVR + adjoint + fp32 accumulation: the widest network's most registers
+            out.append(cb.fitted(cb.KernelVariant("render", c, layers, 16, "snakealt", "adjoint", "dvr")))
+        else:
             out.append(cb.fitted(cb.KernelVariant("render", c, layers, 16, act, "fd", "dvr", fp32_accum=i % 2 == 0)))
     out.append(cb.fitted(cb.KernelVariant("sample", 32, 3, 16, "snakealt", "adjoint", fp32_accum=False)))
     out.append(cb.fitted(cb.KernelVariant("sample", 48, 6, 16, "snake", "fd")))
