@@ -471,7 +471,7 @@ def cuda_status() -> tuple[bool, str]:
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             if "found" in msg:  # the loader's multi-sentence "cannot be found via system search ..."
                 msg = "libcuda not found"
-            return False, f"no NVIDIA driver ({msg})"
+            return False, f"no NVIDIA driver: {msg}"
         if err != drv.CUresult.CUDA_SUCCESS:
             return False, f"CUDA driver initialisation failed ({err.name})"
         count = _ck(drv.cuDeviceGetCount(), "cuDeviceGetCount")
