@@ -259,6 +259,14 @@ def cmd_decode(args) -> int:
     return 0
 
 
+def _sizes_record(path: str, asset, source_bytes: int, lo: float, hi: float) -> dict:
+    """The part of an `evaluate` record that is not the error: sizes, ratio, training, range."""
+    size = Path(path).stat().st_size
+    s = _asset_summary(path, asset)
+    return {"ratio": round(source_bytes / size, 3), "asset_bytes": size, "original_bytes": source_bytes,
+            "train_seconds": s["train_seconds"], "epochs": s["epochs"], "data_range": [lo, hi]}
+
+
 def cmd_evaluate(args) -> int:
     from .asset import load_asset
     from .evaluator import decode
@@ -282,18 +290,8 @@ def cmd_evaluate(args) -> int:
     ref = volume.data.astype(np.float32)
     lo, hi = float(ref.min()), float(ref.max())
     decoded = decode(asset, time=args.time, sampler=_sampler(asset, args.device))
-    size = Path(args.asset).stat().st_size
-    s = _asset_summary(args.asset, asset)
-    record = {
-        "psnr_db": round(psnr(ref, decoded, hi - lo), 3),
-        "max_abs_error": max_abs_error(ref, decoded),
-        "ratio": round(volume.nbytes / size, 3),
-        "asset_bytes": size,
-        "original_bytes": volume.nbytes,
-        "train_seconds": s["train_seconds"],
-        "epochs": s["epochs"],
-        "data_range": [lo, hi],
-    }
+    record = {"psnr_db": round(psnr(ref, decoded, hi - lo), 3), "max_abs_error": max_abs_error(ref, decoded),
+              **_sizes_record(args.asset, asset, volume.nbytes, lo, hi)}
     _print(args, record, f"{args.asset} vs {args.reference}: PSNR {record['psnr_db']:.2f} dB, max abs error "
                          f"{record['max_abs_error']:.4g}, ratio 1:{record['ratio']:.1f}")
     return 0
@@ -323,20 +321,9 @@ def _evaluate_sequence(args, asset) -> int:
         worst = max(worst, e)
         frames.append({"frame": n, "psnr_db": round(psnr_from_mse(m, rng), 3), "max_abs_error": e,
                        "trained": n in trained})
-    size = Path(args.asset).stat().st_size
-    s = _asset_summary(args.asset, asset)
-    record = {
-        "psnr_db": round(psnr_from_mse(total / len(frames), rng), 3),
-        "mean_frame_psnr_db": round(float(np.mean([f["psnr_db"] for f in frames])), 3),
-        "max_abs_error": worst,
-        "ratio": round(seq.nbytes / size, 3),
-        "asset_bytes": size,
-        "original_bytes": seq.nbytes,
-        "train_seconds": s["train_seconds"],
-        "epochs": s["epochs"],
-        "data_range": [lo, hi],
-        "frames": frames,
-    }
+    record = {"psnr_db": round(psnr_from_mse(total / len(frames), rng), 3),
+              "mean_frame_psnr_db": round(float(np.mean([f["psnr_db"] for f in frames])), 3),
+              "max_abs_error": worst, **_sizes_record(args.asset, asset, seq.nbytes, lo, hi), "frames": frames}
     lines = [f"  frame {f['frame']:5d}: PSNR {f['psnr_db']:6.2f} dB{'' if f['trained'] else '  (not trained)'}"
              for f in frames]
     lines.append(f"{args.asset} vs {args.reference}: PSNR {record['psnr_db']:.2f} dB pooled over "
