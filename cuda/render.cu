@@ -149,6 +149,15 @@ __device__ void skip_empty(const RenderParams& p, const Ray& r, int& k) {
   }
 }
 
+// t of the ray's next lattice sample after empty-space skipping; a ray past t1 becomes inactive.
+__device__ __forceinline__ float next_sample(const RenderParams& p, const Ray& r, int& k, bool& active) {
+  if (!active) return 0.f;
+  skip_empty(p, r, k);
+  const float t = sample_t(r, k);
+  if (!(t < r.t1)) active = false;
+  return t;
+}
+
 // TF lookup (docs/rendering.md §4) exactly as core/raymarch.py:_texel, from float32 tables.
 __device__ __forceinline__ float4 tf_lookup(const RenderParams& p, float v) {
   float c = fsub(fmul(v, (float)p.tf_res), 0.5f);
@@ -227,12 +236,7 @@ extern "C" __global__ void NV_BOUNDS fvsrn_render(const RenderParams p) {
     for (int i = 0; i < 4; ++i) r.rgba[i] = 0.f;
     r.depth = 1.0f / 0.0f;
     while (__any_sync(FULL, active)) {
-      float t = 0.f;
-      if (active) {
-        skip_empty(p, r, k);
-        t = sample_t(r, k);
-        if (!(t < r.t1)) active = false;
-      }
+      float t = next_sample(p, r, k, active);
       const float3 u = active ? at(r, t) : dummy;
       float v = density(w, p, u);
       bool shaded = false;
@@ -271,12 +275,7 @@ extern "C" __global__ void NV_BOUNDS fvsrn_render(const RenderParams p) {
     // ISO: first lattice sample with v >= iso, then bisection and shading (warp-collective).
     bool hit = false;
     while (__any_sync(FULL, active)) {
-      float t = 0.f;
-      if (active) {
-        skip_empty(p, r, k);
-        t = sample_t(r, k);
-        if (!(t < r.t1)) active = false;
-      }
+      float t = next_sample(p, r, k, active);
       const float3 u = active ? at(r, t) : dummy;
       const float v = density(w, p, u);
       hit = active && v >= p.iso;
