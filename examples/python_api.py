@@ -20,6 +20,7 @@ import numpy as np
 from neuvol.core import CompressSettings, NeuvolError, compress_sequence, load_asset, read_sequence, save_asset
 from neuvol.core.backend import AssetRenderer, PointSampler
 from neuvol.core.camera import Camera
+from neuvol.core.cli_render import box_centre_and_radius
 from neuvol.core.decode_io import write_decoded
 from neuvol.core.image_io import save_image
 from neuvol.core.sequence_io import parse_frames
@@ -58,10 +59,9 @@ def main() -> None:
     print(f"{out / 'frame.vdb'} written at time {args.time}; density at 5 points: {np.round(sampler.sample(u, args.time), 3)}")
 
     box = asset.normalised_to_world()
-    centre = box @ np.array([0.5, 0.5, 0.5, 1.0])
-    radius = float(np.linalg.norm(box[:3, :3] @ np.full(3, 0.5)))
-    distance = 1.05 * radius / math.sin(math.radians(40.0) / 2)
-    camera = Camera.orbit(30.0, 20.0, distance, 40.0, 384, 384, target=centre[:3])
+    centre, radius = box_centre_and_radius(box)
+    distance = 1.05 * radius / math.sin(math.radians(40.0) / 2)  # the bounding sphere fills the 40° view
+    camera = Camera.orbit(30.0, 20.0, distance, 40.0, 384, 384, target=centre)
     image = AssetRenderer(asset, "auto", notice).render(camera, resolve_tf("fire"), None, box, args.time)
     save_image(out / "frame.png", image.rgba, image.depth)
     print(f"{out / 'frame.png'}: rendered in {image.seconds:.2f} s")
