@@ -126,18 +126,19 @@ def add_commands(subparsers) -> None:
     p.set_defaults(func=cmd_compare_render, width=256, height=256)
 
 
-def renderer_for(path: str, device: str, time: float | None):
-    """The render function for INPUT: core/backend.AssetRenderer for an asset (the fused CUDA
-    marcher, or the CPU with a one-line notice why), the CPU renderer for a plain volume."""
-    if Path(path).suffix.lower() != ".nvol":
+def renderer_for(field, device: str):
+    """The render function for a loaded INPUT: core/backend.AssetRenderer for an asset (the fused
+    CUDA marcher, or the CPU with a one-line notice why), the CPU renderer for a plain volume."""
+    from .evaluator import AssetField
+
+    if not isinstance(field, AssetField):
         return render
-    from .asset import load_asset
     from .backend import AssetRenderer
 
-    r = AssetRenderer(load_asset(path), device, notify=lambda m: print(f"neuvol: {m}", file=sys.stderr))
+    r = AssetRenderer(field.asset, device, notify=lambda m: print(f"neuvol: {m}", file=sys.stderr))
     if r.gpu is None:
         return render
-    return lambda field, camera, tf, settings, box: r.render(camera, tf, settings, box, time)
+    return lambda field, camera, tf, settings, box: r.render(camera, tf, settings, box, field.time)
 
 
 def _check_size(args) -> None:
@@ -156,7 +157,7 @@ def cmd_render(args) -> int:
         camera = orbit_camera(args, box, args.yaw)
     else:
         camera = camera_from_file(args.camera, args.width, args.height)
-    result = renderer_for(args.input, args.device, args.time)(field, camera, tf, settings_from(args), box)
+    result = renderer_for(field, args.device)(field, camera, tf, settings_from(args), box)
     save_image(out, result.rgba, result.depth)
     report = {"output": str(out), "width": camera.width, "height": camera.height,
               "seconds": round(result.seconds, 4), "samples": result.samples,
