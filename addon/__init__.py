@@ -17,8 +17,11 @@ def _modules():
 def register() -> None:
     import bpy
 
-    from . import frames, ops_compress, ops_import, overlay, properties, storage
+    from . import compat, frames, ops_compress, ops_import, overlay, properties, storage, training_input
+    from .package import user_dir
 
+    compat.expose_bundled_modules()  # OpenVDB for .vdb reading and writing (Blender 4.5+)
+    training_input.remove_stale(user_dir("training"))
     for module in _modules():
         for cls in module.CLASSES:
             bpy.utils.register_class(cls)
@@ -34,7 +37,7 @@ def register() -> None:
 def unregister() -> None:
     import bpy
 
-    from . import frames, ops_compress, ops_import, overlay, properties, storage
+    from . import frames, ops_compress, ops_import, overlay, properties, storage, training_python
 
     bpy.types.STATUSBAR_HT_header.remove(ops_compress.draw_status)
     bpy.types.TOPBAR_MT_file_import.remove(ops_import.menu_import)
@@ -43,5 +46,6 @@ def unregister() -> None:
     frames.unregister_handlers()
     storage.unregister_handlers()
     properties.unregister_properties()
+    training_python.forget()
     while _registered:
         bpy.utils.unregister_class(_registered.pop())

@@ -11,13 +11,15 @@ from __future__ import annotations
 
 import bpy
 
+from .compat import COMPOSITOR_NODE_GROUP
+
 IMAGE_NODE = "Neural Volume Image"
 OVER_NODE = "Neural Volume Over"
 
 
 def compositor_tree(scene):
     """The scene's compositor node tree and its output node, created when missing."""
-    if hasattr(scene, "compositing_node_group"):
+    if COMPOSITOR_NODE_GROUP:
         tree = scene.compositing_node_group
         if tree is None:
             tree = bpy.data.node_groups.new(f"{scene.name} Compositing", "CompositorNodeTree")

@@ -7,60 +7,62 @@ the status bar; Esc or the Cancel button asks the process to stop early and keep
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import bpy
 
+from . import training_python
 from .objects import active_neural_object
-from .package import ROOT_DIR, ROOT_PACKAGE
-from .preferences import TORCH_HINT, training_python
+from .package import ROOT_DIR, ROOT_PACKAGE, user_dir
 from .reporting import reports_errors
 from .storage import asset_file, default_asset_path, forget_cached, sync_embedding
 from .training import TrainingError, TrainingJob, cli_command, compress_args, format_seconds
+from .training_input import TrainingInput, training_input
 
 # Running jobs by object name: what the Cancel button, the status bar and unregister reach.
 JOBS: dict[str, TrainingJob] = {}
 
 
-def training_args(obj, output: str, ratio: float, time_limit: float, device: str, max_bytes: int) -> list[str]:
-    """CLI arguments that train on the object's source as it was imported (dims/type/grid, and a
-    sequence's pattern, frames and keyframe/training spacing)."""
-    from ..core.errors import NeuvolError
-
-    s = obj.neuvol
-    if not s.source_path:
-        raise NeuvolError(f"{obj.name}: no source volume to compress (import one first)")
-    path = bpy.path.abspath(s.source_path)
-    sequence = {}
-    if s.source_frames:
-        from ..core.sequence_io import find_frames, parse_frames
-
-        find_frames(path, parse_frames(s.source_frames))  # a missing frame fails here, not in the process
-        sequence = {"frames": s.source_frames, "keyframe_every": s.keyframe_every, "train_every": s.train_every}
-    elif not os.path.isfile(path):
-        raise NeuvolError(f"{path}: source volume not found")
-    ext = Path(path).suffix.lower()
-    raw = ext == ".raw"
-    return compress_args(path, output, ratio, time_limit, device, max_bytes=max_bytes,
-                         shape=tuple(s.source_dims) if raw else None, dtype=s.source_dtype if raw else "",
-                         grid=s.source_grid if ext == ".vdb" else "", **sequence)
+def training_args(obj, output: str, ratio: float, time_limit: float, device: str, max_bytes: int,
+                  folder: Path) -> tuple[TrainingInput, list[str]]:
+    """The training source (hand-over files planned in `folder`) and the CLI arguments for it."""
+    source = training_input(obj, folder)
+    args = compress_args(source.source, output, ratio, time_limit, device, max_bytes=max_bytes, shape=source.shape,
+                         dtype=source.dtype, frames=source.frames, keyframe_every=obj.neuvol.keyframe_every,
+                         train_every=obj.neuvol.train_every)
+    return source, args
 
 
 def start_job(obj, ratio: float, time_limit: float, device: str, max_bytes: int) -> tuple[TrainingJob, str]:
+    """Start training `obj`'s asset. The job first checks the Training Python and writes the
+    hand-over files on its worker thread, then runs the CLI there."""
     from ..core.errors import NeuvolError
 
-    python = training_python()
-    if python is None:
-        raise NeuvolError(TORCH_HINT)
     if not obj.neuvol.asset_path:
         obj.neuvol.asset_path = default_asset_path(obj)
     output = str(asset_file(obj))
-    args = training_args(obj, output, ratio, time_limit, device, max_bytes)
+    folder = Path(tempfile.mkdtemp(prefix=f"{bpy.path.clean_name(obj.name)}-", dir=user_dir("training")))
+    try:
+        source, args = training_args(obj, output, ratio, time_limit, device, max_bytes, folder)
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+    python, handed = training_python.interpreter(), training_python.handed_modules()
+
+    def prepare(should_stop) -> None:
+        report = training_python.check(python, handed)
+        if not report.can_train:
+            raise NeuvolError(f"Training Python {python}: {report.summary()}. {training_python.SETUP_HINT}")
+        source.write_handover(should_stop)
+
     Path(output).parent.mkdir(parents=True, exist_ok=True)
-    job = TrainingJob(cli_command(python, ROOT_DIR, args, ROOT_PACKAGE), env=dict(os.environ)).start()
+    job = TrainingJob(cli_command(python, ROOT_DIR, args, ROOT_PACKAGE, handed), env=dict(os.environ),
+                      prepare=prepare, cleanup=lambda: shutil.rmtree(folder, ignore_errors=True)).start()
     JOBS[obj.name] = job
     s = obj.neuvol
-    s.training, s.progress, s.status = True, 0.0, "starting"
+    s.training, s.progress, s.status = True, 0.0, job.status
     return job, output
 
 
@@ -72,6 +74,7 @@ def show_progress(obj, job: TrainingJob) -> None:
 def finish_job(obj, job: TrainingJob) -> None:
     """Record the result on the object (stats, embedded copy) and hide the original."""
     JOBS.pop(obj.name, None)
+    job.close()
     s = obj.neuvol
     s.training = False
     if job.error is not None:
@@ -146,7 +149,7 @@ class NEUVOL_OT_compress(bpy.types.Operator):
             finish_job(obj, job)
             raise NeuvolError(f"{obj.name}: {err}") from None
         except BaseException:
-            job.kill()
+            job.close()
             JOBS.pop(obj.name, None)
             obj.neuvol.training = False
             raise
@@ -171,7 +174,7 @@ class NEUVOL_OT_compress(bpy.types.Operator):
         job = JOBS.get(self._object_name)
         if obj is None or job is None:
             if job is not None:
-                job.kill()
+                job.close()
                 JOBS.pop(self._object_name, None)
             return self._end(context, {"CANCELLED"})
         if event.type == "ESC" and event.value == "PRESS":
@@ -222,7 +225,7 @@ def draw_status(self, context) -> None:
 
 def kill_all() -> None:
     for job in JOBS.values():
-        job.kill()
+        job.close()
     JOBS.clear()
 
 

@@ -17,7 +17,7 @@ from .frames import OFFSET_KEY, whole_frames
 from .objects import active_neural_object, native_volume_object, play_as_sequence
 from .package import user_dir
 from .placement import unit_index_to_world
-from .properties import BLEND_RELATIVE
+from .compat import BLEND_RELATIVE
 from .renderers import point_sampler
 from .reporting import reports_errors
 from .sequences import plays_natively

@@ -21,6 +21,7 @@ import bpy
 import numpy as np
 from bpy_extras.io_utils import ImportHelper
 
+from . import compat
 from .frames import OFFSET_KEY
 from .objects import create_neural_object, native_volume_object, play_as_sequence
 from .package import user_dir
@@ -244,7 +245,7 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
         placed = Volume(source.data, index_to_world=fitted_index_to_world(source.dims, self.size, context.scene.cursor.location))
         obj = create_neural_object(context, name, placed.normalised_to_world())
         _record_source(obj, path, source, "")
-        if self.show_original:
+        if self.show_original and compat.openvdb_status()[0]:  # else the panel notes why there is no preview
             obj.neuvol.original = native_volume_object(context, f"{name} original", write_preview_vdb(source, name),
                                                        obj, in_unit_box=True)
         return obj

@@ -6,16 +6,13 @@ the image is composited over the regular render result (`compositing.py`).
 """
 from __future__ import annotations
 
-import os
-import tempfile
-
 import bpy
 import numpy as np
 
 from .compositing import composite_over_render
 from .look import object_box, render_settings, scene_camera, transfer_function
 from .objects import active_neural_object
-from .properties import BLEND_RELATIVE
+from .compat import BLEND_RELATIVE
 from .reporting import reports_errors
 from .storage import has_asset, load_object_asset
 
@@ -36,40 +33,6 @@ def store_image(rgba: np.ndarray, name: str = IMAGE_NAME):
     return image
 
 
-def write_exr(path: str, rgba: np.ndarray, depth: np.ndarray) -> None:
-    """RGBA + Z (float32, premultiplied) through the OpenImageIO that Blender bundles, else the
-    OpenEXR module core.image_io uses; written to a temporary file and moved into place."""
-    from ..core.errors import NeuvolError
-
-    folder = os.path.dirname(path) or "."
-    if not os.path.isdir(folder):
-        raise NeuvolError(f"{path}: folder {folder} does not exist")
-    getattr(bpy.utils, "expose_bundled_modules", lambda: None)()  # bpy module: put OIIO on sys.path
-    try:
-        import OpenImageIO as oiio
-    except ImportError:
-        from ..core.image_io import save_exr
-
-        save_exr(path, rgba, depth)
-        return
-    height, width = rgba.shape[:2]
-    spec = oiio.ImageSpec(width, height, 5, "float")
-    spec.channelnames = ("R", "G", "B", "A", "Z")
-    spec.alpha_channel, spec.z_channel = 3, 4
-    spec.attribute("compression", "zip")
-    pixels = np.dstack([rgba, depth]).astype(np.float32)
-    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=".tmp.exr", dir=folder)
-    os.close(fd)
-    try:
-        out = oiio.ImageOutput.create(tmp)
-        if out is None or not out.open(tmp, spec) or not out.write_image(pixels) or not out.close():
-            raise NeuvolError(f"{path}: cannot write EXR ({oiio.geterror() if out is None else out.geterror()})")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 class NEUVOL_OT_render(bpy.types.Operator):
     """Render the active neural volume from the scene camera at the scene resolution"""
 
@@ -88,6 +51,7 @@ class NEUVOL_OT_render(bpy.types.Operator):
     @reports_errors
     def execute(self, context):
         from .frames import object_time
+        from ..core.image_io import save_exr
         from .renderers import asset_renderer
 
         obj = active_neural_object(context)
@@ -109,7 +73,7 @@ class NEUVOL_OT_render(bpy.types.Operator):
                    f"{result.seconds:.1f} s on the {renderer.backend.upper()})")
         if path:
             path = bpy.path.abspath(path)
-            write_exr(path, result.rgba, result.depth)
+            save_exr(path, result.rgba, result.depth)
             message += f", {path}"
         if scene.neuvol.composite:
             composite_over_render(scene, image)

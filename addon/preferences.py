@@ -1,18 +1,11 @@
-"""Add-on preferences: which Python trains (it needs PyTorch), the training device, and where
+"""Add-on preferences: which Python trains (and what it can do), the training device, and where
 neural volumes are rendered (core/backend.py's rule: CUDA when usable, else the CPU)."""
 from __future__ import annotations
 
-import sys
-
 import bpy
 
+from . import compat, training_python
 from .package import ROOT_PACKAGE
-from .training import python_has_torch
-
-TORCH_HINT = ("Training needs PyTorch: install it into a Python 3.11 (pip install torch) and set "
-              "'Training Python' to that interpreter")
-
-_torch_cache: dict[str, bool] = {}
 
 
 class NeuvolPreferences(bpy.types.AddonPreferences):
@@ -20,8 +13,8 @@ class NeuvolPreferences(bpy.types.AddonPreferences):
 
     python_path: bpy.props.StringProperty(
         name="Training Python",
-        description="Python interpreter with PyTorch that runs training; empty: Blender's own Python "
-                    "when it has torch",
+        description="Python 3.11 with torch and numpy that runs training (numba comes from the "
+                    "extension); empty: Blender's own Python",
         subtype="FILE_PATH",
     )
     device: bpy.props.EnumProperty(
@@ -42,11 +35,45 @@ class NeuvolPreferences(bpy.types.AddonPreferences):
 
     def draw(self, context):
         layout = self.layout
-        layout.prop(self, "python_path")
+        col = layout.column()
+        col.prop(self, "python_path")
+        python = training_python.interpreter()
+        row = col.row()
+        row.operator("neuvol.check_training_python", icon="FILE_REFRESH")
+        report = training_python.last_report(python)
+        if training_python.checking(python):
+            row.label(text=f"Checking {python} ...", icon="SORTTIME")
+        elif report is None:
+            row.label(text="Not checked yet (Train checks it too)", icon="QUESTION")
+        else:
+            row.label(text=report.summary(), icon="CHECKMARK" if report.can_train else "ERROR")
+            if not report.can_train:
+                col.label(text=training_python.SETUP_HINT, icon="INFO")
         layout.prop(self, "device")
         layout.prop(self, "render_device")
-        if training_python() is None:
-            layout.label(text=TORCH_HINT, icon="INFO")
+        for note in compat.notes():
+            layout.label(text=note, icon="INFO")
+
+
+class NEUVOL_OT_check_training_python(bpy.types.Operator):
+    """Ask the Training Python what it can do (torch, CUDA, numba), without blocking Blender"""
+
+    bl_idname = "neuvol.check_training_python"
+    bl_label = "Check Training Python"
+
+    def execute(self, context):
+        python = training_python.interpreter()
+        training_python.start_check(python, training_python.handed_modules())
+
+        def redraw_until_done():
+            for window in bpy.context.window_manager.windows:
+                for area in window.screen.areas:
+                    if area.type == "PREFERENCES":
+                        area.tag_redraw()
+            return 0.5 if training_python.checking(python) else None
+
+        bpy.app.timers.register(redraw_until_done, first_interval=0.5)
+        return {"FINISHED"}
 
 
 def preferences() -> NeuvolPreferences | None:
@@ -59,14 +86,4 @@ def render_device() -> str:
     return prefs.render_device if prefs is not None else "auto"
 
 
-def training_python() -> str | None:
-    """The interpreter that trains: the configured one, else Blender's own if it has torch."""
-    prefs = preferences()
-    configured = bpy.path.abspath(prefs.python_path) if prefs is not None and prefs.python_path else ""
-    candidate = configured or sys.executable
-    if candidate not in _torch_cache:
-        _torch_cache[candidate] = python_has_torch(candidate)
-    return candidate if _torch_cache[candidate] else None
-
-
-CLASSES = (NeuvolPreferences,)
+CLASSES = (NeuvolPreferences, NEUVOL_OT_check_training_python)

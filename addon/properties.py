@@ -9,16 +9,8 @@ from __future__ import annotations
 
 import bpy
 
-def _blend_relative() -> set[str]:
-    """Blender 4.5+ warns about '//' paths unless the property says it supports them (4.2 lacks the option)."""
-    try:
-        bpy.props.StringProperty(subtype="FILE_PATH", options={"PATH_SUPPORTS_BLEND_RELATIVE"})
-    except TypeError:
-        return set()
-    return {"PATH_SUPPORTS_BLEND_RELATIVE"}
+from .compat import BLEND_RELATIVE
 
-
-BLEND_RELATIVE = _blend_relative()
 DTYPES = [(d, d, f"{d} voxels") for d in ("uint8", "uint16", "int16", "float32", "float64")]
 
 

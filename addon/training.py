@@ -13,20 +13,30 @@ import os
 import queue
 import signal
 import subprocess
-import sys
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
-# Runs the CLI with the package name `neuvol` bound to the extension's own directory, whatever
-# that directory is called and whatever package name Blender gave it (`bl_ext.<repo>.neuvol`).
-# The subprocess imports the package under the SAME dotted name it has in Blender
-# (bl_ext.<repo>.neuvol): numba's on-disk kernel cache next to the sources pickles references
-# to that module name, so a process that imported it as plain `neuvol` failed to load a cache
+# Runs a module of the package (the CLI, or core.environment for the check) in another Python,
+# with the package name bound to the extension's own directory, whatever that directory is called.
+# The child imports the package under the SAME dotted name it has in Blender
+# (bl_ext.<repo>.neuvol): numba's on-disk kernel cache next to the sources pickles references to
+# that module name, so a process that imported it as plain `neuvol` failed to load a cache
 # Blender had written ("No module named 'bl_ext'") — and shares it correctly this way.
+# `handed` maps top-level module names (numba, llvmlite) to the folder Blender imports them from
+# (the extension's bundled wheels): a finder placed after the child's own ones resolves exactly
+# those names there, so the child gets what it lacks and nothing else of Blender's environment.
 BOOTSTRAP = (
-    "import importlib.util, runpy, sys, types\n"
-    "root, name = sys.argv[1], sys.argv[2]\n"
+    "import importlib.abc, importlib.machinery, importlib.util, json, runpy, sys, types\n"
+    "root, name, module, handed = sys.argv[1], sys.argv[2], sys.argv[3], json.loads(sys.argv[4])\n"
+    "class Handed(importlib.abc.MetaPathFinder):\n"
+    "    def find_spec(self, fullname, path=None, target=None):\n"
+    "        if path is None and fullname in handed:\n"
+    "            return importlib.machinery.PathFinder.find_spec(fullname, [handed[fullname]])\n"
+    "        return None\n"
+    "sys.meta_path.append(Handed())\n"
     "parts = name.split('.')\n"
     "for i in range(1, len(parts)):\n"
     "    parent = '.'.join(parts[:i])\n"
@@ -36,17 +46,24 @@ BOOTSTRAP = (
     "        sys.modules[parent] = pkg\n"
     "spec = importlib.util.spec_from_file_location(name, root + '/__init__.py',"
     " submodule_search_locations=[root])\n"
-    "module = importlib.util.module_from_spec(spec)\n"
-    "sys.modules[name] = module\n"
-    "spec.loader.exec_module(module)\n"
-    "sys.argv = ['neuvol'] + sys.argv[3:]\n"
-    "runpy.run_module(name + '.core.cli', run_name='__main__', alter_sys=True)\n"
+    "package = importlib.util.module_from_spec(spec)\n"
+    "sys.modules[name] = package\n"
+    "spec.loader.exec_module(package)\n"
+    "sys.argv = ['neuvol'] + sys.argv[5:]\n"
+    "runpy.run_module(name + '.' + module, run_name='__main__', alter_sys=True)\n"
 )
 
 
-def cli_command(python: str, root: str | os.PathLike, args: list[str], package: str = "neuvol") -> list[str]:
-    """argv that runs `<package>.core.cli ARGS` from the package directory `root` in `python`."""
-    return [python, "-c", BOOTSTRAP, str(Path(root).resolve()), package, *args]
+def module_command(python: str, root: str | os.PathLike, module: str, args: list[str], package: str = "neuvol",
+                   handed: dict[str, str] | None = None) -> list[str]:
+    """argv that runs `<package>.<module> ARGS` from the package directory `root` in `python`."""
+    return [python, "-c", BOOTSTRAP, str(Path(root).resolve()), package, module, json.dumps(handed or {}), *args]
+
+
+def cli_command(python: str, root: str | os.PathLike, args: list[str], package: str = "neuvol",
+                handed: dict[str, str] | None = None) -> list[str]:
+    """argv that runs `<package>.core.cli ARGS` (the `neuvol` command line) in `python`."""
+    return module_command(python, root, "core.cli", args, package, handed)
 
 
 def compress_args(source: str, output: str, ratio: float, time_limit: float, device: str,
@@ -107,14 +124,20 @@ def format_seconds(seconds: float) -> str:
 
 @dataclass
 class TrainingJob:
-    """One running training process and what it has reported so far.
+    """One training process and what it has reported so far.
 
-    Reader threads move stdout lines into a queue and collect stderr, so `poll()` never blocks
-    and a chatty child never stalls on a full pipe.
+    `prepare` (optional) runs on a worker thread before the process starts: checking the
+    Training Python and writing hand-over files take seconds to minutes and must not freeze
+    Blender; it gets a `should_stop()` to honour a cancel and raises `NeuvolError` for a user
+    problem. Reader threads move stdout lines into a queue and collect stderr, so `poll()` never
+    blocks and a chatty child never stalls on a full pipe. `close()` ends the job for good and
+    runs `cleanup` (removing hand-over files) once.
     """
 
     command: list[str]
     env: dict[str, str] | None = None
+    prepare: Callable[[Callable[[], bool]], None] | None = None
+    cleanup: Callable[[], None] | None = None
     fraction: float = 0.0
     status: str = "starting"
     last_progress: dict | None = None
@@ -125,11 +148,44 @@ class TrainingJob:
     _lines: queue.Queue = field(default_factory=queue.Queue, repr=False)
     _stderr: list[str] = field(default_factory=list, repr=False)
     _threads: list[threading.Thread] = field(default_factory=list, repr=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _preparing: threading.Thread | None = field(default=None, repr=False)
+    _closed: bool = field(default=False, repr=False)
 
     def start(self) -> "TrainingJob":
+        if self.prepare is None:
+            self._launch()
+        else:
+            self.status = "preparing"
+            self._preparing = threading.Thread(target=self._prepare_then_launch, daemon=True)
+            self._preparing.start()
+        return self
+
+    def _prepare_then_launch(self) -> None:
+        from ..core.errors import NeuvolError
+
+        try:
+            self.prepare(lambda: self.cancelled)
+        except NeuvolError as exc:
+            self.error = str(exc)
+            return
+        except Exception as exc:  # noqa: BLE001 - a bug: reported as the job's failure, traceback kept on stderr
+            import traceback
+
+            traceback.print_exc()
+            self.error = f"preparing the training failed: {' '.join(str(exc).split()) or type(exc).__name__}"
+            return
+        with self._lock:
+            if self.cancelled:
+                self.error = "cancelled before training started"
+            else:
+                self._launch()
+
+    def _launch(self) -> None:
         kwargs = {}
         if os.name == "nt":
             kwargs["creationflags"] = subprocess.CREATE_NEW_PROCESS_GROUP
+        self.status = "starting"
         self._process = subprocess.Popen(
             self.command, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
             text=True, encoding="utf-8", errors="replace", bufsize=1, env=self.env, **kwargs)
@@ -137,7 +193,6 @@ class TrainingJob:
             thread = threading.Thread(target=_pump, args=(stream, sink), daemon=True)
             thread.start()
             self._threads.append(thread)
-        return self
 
     @property
     def running(self) -> bool:
@@ -169,21 +224,38 @@ class TrainingJob:
         return events
 
     def cancel(self) -> None:
-        """Ask the process to stop early; it saves its best model and still reports "done"."""
-        if self._process is None or self._process.poll() is not None:
-            return
-        self.cancelled = True
-        self.status = "stopping (keeping the best model so far)"
-        if os.name == "nt":
-            self._process.send_signal(signal.CTRL_BREAK_EVENT)
-        else:
-            self._process.send_signal(signal.SIGINT)
+        """Ask the process to stop early; it saves its best model and still reports "done".
+        Before the process started, it never starts."""
+        with self._lock:
+            if not self.running:
+                return
+            self.cancelled = True
+            self.status = "stopping (keeping the best model so far)"
+            if self._process is None or self._process.poll() is not None:
+                return
+            if os.name == "nt":
+                self._process.send_signal(signal.CTRL_BREAK_EVENT)
+            else:
+                self._process.send_signal(signal.SIGINT)
 
     def kill(self) -> None:
         """Stop without waiting for a save (Blender is closing or the add-on is unregistered)."""
-        if self._process is not None and self._process.poll() is None:
-            self._process.kill()
-            self._process.wait(timeout=10)
+        with self._lock:
+            self.cancelled = True
+            if self._process is not None and self._process.poll() is None:
+                self._process.kill()
+                self._process.wait(timeout=10)
+
+    def close(self) -> None:
+        """End the job for good (killing a process still running) and run `cleanup` once."""
+        if self.running:
+            self.kill()
+        if self._preparing is not None:
+            self._preparing.join()
+        if not self._closed:
+            self._closed = True
+            if self.cleanup is not None:
+                self.cleanup()
 
     def wait(self, interval: float = 0.1, on_progress=None) -> dict:
         """Block until done (the operator's `execute`); returns the "done" event or raises."""
@@ -193,11 +265,15 @@ class TrainingJob:
 
         while self.running:
             self.poll(progress_only)
-            if self.running:
+            if not self.running:
+                break
+            if self._process is not None:
                 try:
                     self._process.wait(timeout=interval)
                 except subprocess.TimeoutExpired:
                     pass
+            else:
+                time.sleep(interval)
         if self.error is not None:
             raise TrainingError(self.error)
         return self.result
@@ -233,14 +309,25 @@ def _pump(stream, sink) -> None:
     stream.close()
 
 
-def python_has_torch(python: str) -> bool:
-    """Whether `import torch` works in that Python (run in a child so a broken torch can't crash us)."""
-    if Path(python).resolve() == Path(sys.executable).resolve():
-        import importlib.util
+def check_python(python: str, root: str | os.PathLike, package: str = "neuvol",
+                 handed: dict[str, str] | None = None, timeout: float = 180.0):
+    """What `python` can do, as it would train: core.environment's report, run in that
+    interpreter with the modules it would be handed. Never raises for a broken interpreter: a
+    Python that does not start or answer is a report whose problem says so."""
+    from ..core.environment import Report
 
-        return importlib.util.find_spec("torch") is not None
+    command = module_command(python, root, "core.environment", ["--json"], package, handed)
     try:
-        done = subprocess.run([python, "-c", "import torch"], capture_output=True, timeout=60)
-    except (OSError, subprocess.TimeoutExpired):
-        return False
-    return done.returncode == 0
+        done = subprocess.run(command, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                              encoding="utf-8", errors="replace", timeout=timeout)
+    except FileNotFoundError:
+        return Report("?", python, problems={"core": f"{python}: no such program"})
+    except OSError as exc:
+        return Report("?", python, problems={"core": f"{python}: cannot run it ({exc.strerror or exc})"})
+    except subprocess.TimeoutExpired:
+        return Report("?", python, problems={"core": f"{python}: no answer within {timeout:.0f} s"})
+    lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
+    if done.returncode != 0 or not lines:
+        tail = next((line.strip() for line in reversed(done.stderr.splitlines()) if line.strip()), "no output")
+        return Report("?", python, problems={"core": f"{python} exited with status {done.returncode}: {tail}"})
+    return Report.from_json(lines[-1])

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import bpy
 
+from . import compat
 from .frames import OFFSET_KEY
 from .objects import active_neural_object
 from .ops_compress import JOBS
@@ -18,6 +19,8 @@ class NEUVOL_PT_main(bpy.types.Panel):
 
     def draw(self, context):
         layout = self.layout
+        for note in compat.notes():
+            layout.label(text=note, icon="INFO")
         layout.operator("neuvol.import_volume", icon="IMPORT")
         if context.active_object is not None and context.active_object.type == "VOLUME":
             layout.operator("neuvol.from_volume_object", icon="VOLUME_DATA")

@@ -21,16 +21,28 @@ import os
 # kept 136k. Must be set before torch or numba load their OpenMP runtime; users can override.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from .asset import Asset, load_asset, load_asset_bytes, save_asset
-from .compress import CompressResult, CompressSettings, compress, compress_sequence
-from .config import NetworkConfig
-from .errors import NeuvolError
-from .evaluator import AssetField, Evaluator, decode
-from .volume import Volume
-from .sequence_io import VolumeSequence, read_sequence
-from .volume_io import read_volume, write_volume
+# The API is re-exported lazily (PEP 562): importing one submodule (`core.environment`, which
+# must work where numba or torch is missing, or `core.volume_io`) does not load the rest.
+_EXPORTS = {
+    "Asset": "asset", "load_asset": "asset", "load_asset_bytes": "asset", "save_asset": "asset",
+    "CompressResult": "compress", "CompressSettings": "compress", "compress": "compress",
+    "compress_sequence": "compress", "NetworkConfig": "config", "NeuvolError": "errors",
+    "AssetField": "evaluator", "Evaluator": "evaluator", "decode": "evaluator", "Volume": "volume",
+    "VolumeSequence": "sequence_io", "read_sequence": "sequence_io", "read_volume": "volume_io",
+    "write_volume": "volume_io",
+}
+__all__ = sorted(_EXPORTS)
 
-__all__ = [
-    "Asset", "AssetField", "CompressResult", "CompressSettings", "Evaluator", "NetworkConfig", "NeuvolError",
-    "Volume", "VolumeSequence", "compress", "compress_sequence", "decode", "read_sequence", "load_asset", "load_asset_bytes", "read_volume", "save_asset", "write_volume",
-]
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    from importlib import import_module
+
+    value = getattr(import_module(f".{_EXPORTS[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -11,13 +11,13 @@ from __future__ import annotations
 import json
 import os
 import struct
-import tempfile
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_write_bytes
 from .bricks import BrickGrid
 from .config import NetworkConfig
 from .errors import NeuvolError
@@ -127,24 +127,7 @@ def _encode(asset: Asset) -> bytes:
 def save_asset(asset: Asset, path: str | os.PathLike) -> int:
     """Write atomically (temp file + rename in the same directory); returns the file size."""
     data = asset.to_bytes()
-    path = Path(path)
-    if path.is_dir():
-        raise NeuvolError(f"{path}: is a directory, expected an asset file name")
-    if not path.parent.exists():
-        raise NeuvolError(f"{path}: directory {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as e:
-        Path(tmp).unlink(missing_ok=True)
-        raise NeuvolError(f"{path}: cannot write asset: {e.strerror or e}") from None
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, data)
     return len(data)
 
 

@@ -1,5 +1,5 @@
 """The `neuvol` command line: compress, decode, info, evaluate (+ render, compare-render,
-cuda-check from their own modules).
+cuda-check, check from their own modules).
 
 An input containing a frame slot (`smoke_####.vdb`, `smoke_%04d.vdb`) or naming a directory is a
 sequence; times (`--time`, `--frames`) are the source's own frame numbers.
@@ -398,10 +398,11 @@ def build_parser() -> argparse.ArgumentParser:
     _volume_args(e)
     e.set_defaults(func=cmd_evaluate)
 
-    from . import cli_cuda, cli_render
+    from . import cli_cuda, cli_render, environment
 
     cli_render.add_commands(sub)
     cli_cuda.add_commands(sub)
+    environment.add_commands(sub)
     return p
 
 

@@ -18,13 +18,13 @@ import hashlib
 import json
 import os
 import re
-import tempfile
 import time as _time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_write_bytes
 from .config import ACTIVATIONS, NetworkConfig
 from .errors import NeuvolError
 from .evaluator import time_weights
@@ -290,15 +290,6 @@ def _cache_key(v: KernelVariant, arch: str, sources: dict[str, bytes]) -> str:
     return h.hexdigest()[:40]
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _ptx_constant(ptx: str, name: str) -> list[int]:
@@ -392,9 +383,9 @@ def compile_variant(v: KernelVariant, arch: str, use_cache: bool = True) -> Comp
     if use_cache:
         try:
             cdir.mkdir(parents=True, exist_ok=True)
-            _write_atomic(cdir / f"{key}.cubin", cubin)
-            _write_atomic(cdir / f"{key}.ptx", ptx.encode())
-            _write_atomic(meta_path, json.dumps({"variant": v.name, "arch": arch, "log": log, "seconds": seconds}).encode())
+            atomic_write_bytes(cdir / f"{key}.cubin", cubin)
+            atomic_write_bytes(cdir / f"{key}.ptx", ptx.encode())
+            atomic_write_bytes(meta_path, json.dumps({"variant": v.name, "arch": arch, "log": log, "seconds": seconds}).encode())
         except OSError:
             pass  # an unwritable cache only costs a recompilation next time
     return CompiledKernel(v, arch, cubin, ptx, log, **_parse_log(log), seconds=seconds, cached=False)

@@ -19,7 +19,7 @@ from .asset import Asset
 from .errors import NeuvolError
 from .evaluator import decode_normalised
 from .volume import Volume
-from .volume_io import write_volume
+from .volume_io import EXTENSIONS, write_volume
 
 
 def box_index_to_world(asset: Asset, dims: tuple[int, int, int]) -> np.ndarray:
@@ -47,8 +47,8 @@ def write_decoded(asset: Asset, outputs: list[tuple[Path, float | None]], dims: 
     dims = tuple(int(d) for d in (dims or asset.dims))
     outputs = [(Path(path), time) for path, time in outputs]
     for path, _ in outputs:
-        if path.suffix.lower() not in (".raw", ".npy", ".vdb"):
-            raise NeuvolError(f"{path}: unknown volume file extension '{path.suffix}' (known: .raw, .npy, .vdb)")
+        if path.suffix.lower() not in EXTENSIONS:
+            raise NeuvolError(f"{path}: unknown volume file extension '{path.suffix}' (known: {', '.join(EXTENSIONS)})")
         if not path.parent.is_dir():
             raise NeuvolError(f"{path}: directory {path.parent} does not exist")
         if path.is_dir():

@@ -1,29 +1,17 @@
 """Writing and reading renders: EXR (float, premultiplied, optional Z) and PNG (sRGB 8-bit).
 
-Both writers go through a temporary file in the target folder and os.replace, so an interrupted
-render never leaves a half-written image where a good one was.
+Both writers go through `atomic_write`, so an interrupted render never leaves a half-written
+image where a good one was.
 """
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_write
 from .errors import NeuvolError
-
-
-def _atomic(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp" + path.suffix, dir=path.parent or ".")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _check_rgba(rgba: np.ndarray) -> np.ndarray:
@@ -55,9 +43,9 @@ def save_exr(path: str | os.PathLike, rgba: np.ndarray, depth: np.ndarray | None
 
     def write(tmp):
         with OpenEXR.File(header, channels) as f:
-            f.write(tmp)
+            f.write(str(tmp))
 
-    _atomic(path, write)
+    atomic_write(path, write)
 
 
 def load_exr(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
@@ -100,7 +88,7 @@ def save_png(path: str | os.PathLike, rgba: np.ndarray) -> None:
     out = np.empty(a.shape, dtype=np.uint8)
     out[..., :3] = np.rint(srgb_encode(straight) * 255)
     out[..., 3] = np.rint(alpha * 255)
-    _atomic(path, lambda tmp: Image.fromarray(out, "RGBA").save(tmp, format="PNG"))
+    atomic_write(path, lambda tmp: Image.fromarray(out, "RGBA").save(tmp, format="PNG"))
 
 
 def load_png(path: str | os.PathLike) -> np.ndarray:

@@ -22,9 +22,8 @@ import numpy as np
 
 from .errors import NeuvolError
 from .volume import Volume, normalised_to_world
-from .volume_io import read_volume
+from .volume_io import EXTENSIONS, read_volume
 
-EXTENSIONS = (".raw", ".npy", ".vdb")
 _HASHES = re.compile(r"#+")
 _PRINTF = re.compile(r"%(0?)(\d*)d")
 _RANGE = re.compile(r"^\s*(-?\d+)\s*(?:-\s*(-?\d+)\s*(?::\s*(\d+)\s*)?)?$")
@@ -315,8 +314,13 @@ def read_sequence(
             continue
         (ox, oy, oz), (vx, vy, vz) = o, v.dims
         data[t, oz:oz + vz, oy:oy + vy, ox:ox + vx] = v.data
+    sources = [Path(v.source) for v in vols]
+    if len(sources) > 1 and sources != [p for _, p in listed]:
+        # Hand-over frames (.npz, written by Blender for a training process) name the files they
+        # were read from: the asset records those, not the temporary copies.
+        name = _common_pattern(sources[0].parent, [s.name for s in sources], name).text()
     return VolumeSequence(data, [n for n, _ in listed], to_world, name, first.grid_name,
-                          [v.nbytes for v in vols], [p for _, p in listed])
+                          [v.nbytes for v in vols], sources)
 
 
 @dataclass

@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_write_bytes
 from .errors import NeuvolError
 
 TF_FORMAT = "neuvol-tf"
@@ -88,18 +88,8 @@ class TransferFunction:
 
 
 def save_tf(path: str | os.PathLike, tf: TransferFunction) -> None:
-    """Write the JSON form atomically (temp file in the same folder, then os.replace)."""
-    path = Path(path)
-    text = json.dumps(tf.to_dict(), indent=1) + "\n"
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write the JSON form (atomically)."""
+    atomic_write_bytes(path, (json.dumps(tf.to_dict(), indent=1) + "\n").encode("utf-8"))
 
 
 def load_tf(path: str | os.PathLike) -> TransferFunction:

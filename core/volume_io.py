@@ -1,10 +1,14 @@
-"""Reading and writing volumes: Open SciVis .raw, numpy .npy and OpenVDB .vdb.
+"""Reading and writing volumes: Open SciVis .raw, numpy .npy and .npz, and OpenVDB .vdb.
 
 Every file a user hands us passes through here, so this is where user mistakes become one-line
 `NeuvolError`s that name the file, before a bad array reaches the trainer. Layout conventions
 (docs: /work/shared/docs/conventions.md): arrays are (Z, Y, X), x fastest; OpenVDB index
 (i, j, k) is (x, y, z). OpenVDB is optional and found without importing bpy (see
 `import_openvdb`), so core stays usable outside Blender.
+
+A `.npz` holds a whole `Volume`: the array plus its placement (`index_to_world`), grid name and
+the file it came from, so a volume read with OpenVDB in one process (Blender) reaches another
+(the training process, which may have no OpenVDB) unchanged. It is loaded without pickles.
 """
 from __future__ import annotations
 
@@ -13,8 +17,8 @@ import importlib
 import importlib.util
 import os
 import re
-import secrets
 import struct
+import zipfile
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -22,8 +26,12 @@ from typing import Sequence, Union
 
 import numpy as np
 
+from .atomic import atomic_write
 from .errors import NeuvolError
 from .volume import Volume
+
+EXTENSIONS = (".raw", ".npy", ".npz", ".vdb")
+"""The volume file types neuvol reads and writes."""
 
 DTYPES: dict[str, np.dtype] = {
     name: np.dtype(name) for name in ("uint8", "uint16", "int16", "float32", "float64")
@@ -125,8 +133,8 @@ def read_volume(
     if not p.is_file():
         raise NeuvolError(f"{p}: not a file")
     ext = p.suffix.lower()
-    if ext not in (".raw", ".npy", ".vdb"):
-        raise NeuvolError(f"{p}: unknown volume file extension '{p.suffix}' (known: .raw, .npy, .vdb)")
+    if ext not in EXTENSIONS:
+        raise NeuvolError(f"{p}: unknown volume file extension '{p.suffix}' (known: {', '.join(EXTENSIONS)})")
     if ext != ".raw":
         for option, value in (("shape", shape), ("dtype", dtype)):
             if value is not None:
@@ -135,11 +143,13 @@ def read_volume(
             raise NeuvolError(f"{p}: byteorder= applies only to .raw files")
     if ext != ".vdb" and grid is not None:
         raise NeuvolError(f"{p}: grid= applies only to .vdb files")
-    if ext == ".vdb" and voxel_size is not None:
-        raise NeuvolError(f"{p}: voxel_size= does not apply to .vdb files (they carry their own transform)")
+    if ext in (".vdb", ".npz") and voxel_size is not None:
+        raise NeuvolError(f"{p}: voxel_size= does not apply to {ext} files (they carry their own transform)")
 
     if ext == ".vdb":
         volume = _read_vdb(p, grid, allow_empty)
+    elif ext == ".npz":
+        volume = _read_npz(p, allow_empty)
     else:
         data = _read_raw(p, shape, dtype, byteorder) if ext == ".raw" else _read_npy(p)
         volume = Volume(data=data, index_to_world=_scale_matrix(p, voxel_size), source=str(p),
@@ -206,6 +216,48 @@ def _read_npy(p: Path) -> np.ndarray:
         raise NeuvolError(f"{p}: expected a 3D (Z, Y, X) array, got {data.ndim}D shape {data.shape}")
     source = _source_dtype(p, data.dtype)
     return np.ascontiguousarray(data.astype(source, copy=False))
+
+
+_NPZ_ARRAYS = {"data", "index_to_world", "grid_name", "source"}
+
+
+def _read_npz(p: Path, allow_empty: bool) -> Volume:
+    """A Volume written by `write_volume(... .npz)`. Each member's size is checked against its
+    header before numpy allocates it, so a damaged or hostile file cannot claim gigabytes."""
+    try:
+        with zipfile.ZipFile(p) as archive:
+            members = {name.removesuffix(".npy"): archive.getinfo(name) for name in archive.namelist()}
+            missing = sorted({"data", "index_to_world"} - set(members))
+            if missing:
+                raise NeuvolError(f"{p}: not a neuvol volume (.npz without {', '.join(missing)})")
+            arrays = {}
+            for name in sorted(_NPZ_ARRAYS & set(members)):
+                with archive.open(members[name]) as f:
+                    version = np.lib.format.read_magic(f)
+                    read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                   else np.lib.format.read_array_header_2_0)
+                    shape, fortran, dtype = read_header(f)
+                    if dtype.hasobject:
+                        raise NeuvolError(f"{p}: holds Python objects, which are not loaded")
+                    if members[name].file_size != f.tell() + int(np.prod(shape)) * dtype.itemsize:
+                        raise NeuvolError(f"{p}: damaged .npz ('{name}' does not match its size)")
+                    raw = f.read()
+                    arrays[name] = np.frombuffer(raw, dtype=dtype).reshape(shape, order="F" if fortran else "C")
+    except (zipfile.BadZipFile, ValueError, EOFError, OSError) as exc:
+        raise NeuvolError(f"{p}: truncated or not a valid .npz file ({_one_line(exc)})") from None
+    data = arrays["data"]
+    if data.ndim != 3:
+        raise NeuvolError(f"{p}: expected a 3D (Z, Y, X) array, got {data.ndim}D shape {data.shape}")
+    if data.size == 0 and not allow_empty:
+        raise NeuvolError(f"{p}: the volume is empty (0 voxels)")
+    matrix = np.asarray(arrays["index_to_world"], dtype=np.float64)
+    if matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
+        raise NeuvolError(f"{p}: index_to_world must be 16 finite numbers")
+    text = {k: str(arrays[k]) if k in arrays and arrays[k].dtype.kind == "U" and arrays[k].ndim == 0 else None
+            for k in ("grid_name", "source")}
+    source = _source_dtype(p, data.dtype)
+    return Volume(data=np.ascontiguousarray(data.astype(source)), index_to_world=matrix,
+                  source=text["source"] or str(p), grid_name=text["grid_name"] or _dataset_name(p))
 
 
 def _scale_matrix(p: Path, voxel_size: float | Sequence[float] | None) -> np.ndarray:
@@ -398,7 +450,8 @@ def write_volume(
     """Write a (Z, Y, X) volume atomically: an existing file is replaced whole or left untouched.
 
     .raw: little-endian, x fastest, dtype kept (a NAME_XxYxZ_DTYPE name must match the data).
-    .npy: the array as is. .vdb: one FOG_VOLUME grid, FloatGrid (DoubleGrid for float64; other
+    .npy: the array as is. .npz: the array with its index_to_world, grid name and source (the
+    Volume's, so `read_volume` gives the same Volume back). .vdb: one FOG_VOLUME grid, FloatGrid (DoubleGrid for float64; other
     dtypes become float32), background 0 (zero voxels are inactive, so reading back yields the
     nonzero voxels' bounding box, with a matching transform), transform = index_to_world
     (default: the Volume's, else identity).
@@ -411,8 +464,8 @@ def write_volume(
     else:
         data = np.asarray(data_or_volume)
     ext = p.suffix.lower()
-    if ext not in (".raw", ".npy", ".vdb"):
-        raise NeuvolError(f"{p}: unknown volume file extension '{p.suffix}' (known: .raw, .npy, .vdb)")
+    if ext not in EXTENSIONS:
+        raise NeuvolError(f"{p}: unknown volume file extension '{p.suffix}' (known: {', '.join(EXTENSIONS)})")
     if data.ndim != 3:
         raise NeuvolError(f"{p}: can only write a 3D (Z, Y, X) array, got {data.ndim}D shape {data.shape}")
     if not p.parent.is_dir():
@@ -423,7 +476,7 @@ def write_volume(
     if ext == ".vdb":
         vdb = import_openvdb()
         grid = _make_grid(vdb, p, data, index_to_world, grid_name)
-        _atomic_write(p, lambda tmp: vdb.write(str(tmp), grids=[grid]))
+        atomic_write(p, lambda tmp: vdb.write(str(tmp), grids=[grid]))
         return
     source = _source_dtype(p, data.dtype)
     if ext == ".raw":
@@ -435,9 +488,15 @@ def write_volume(
         if name_dtype is not None and name_dtype != source.name:
             raise NeuvolError(f"{p}: the file name says {name_dtype} but the data is {source.name}")
         payload = np.ascontiguousarray(data, dtype=source.newbyteorder("<"))
-        _atomic_write(p, lambda tmp: _write_bytes(tmp, payload))
+        atomic_write(p, lambda tmp: _write_bytes(tmp, payload))
+    elif ext == ".npz":
+        source_name = data_or_volume.source if isinstance(data_or_volume, Volume) else ""
+        matrix = np.eye(4) if index_to_world is None else np.asarray(index_to_world, dtype=np.float64)
+        arrays = {"data": np.ascontiguousarray(data, dtype=source), "index_to_world": matrix,
+                  "grid_name": np.array(grid_name), "source": np.array(source_name)}
+        atomic_write(p, lambda tmp: _write_npz(tmp, arrays))
     else:
-        _atomic_write(p, lambda tmp: _write_npy(tmp, data))
+        atomic_write(p, lambda tmp: _write_npy(tmp, data))
 
 
 def _make_grid(vdb: ModuleType, p: Path, data: np.ndarray, index_to_world: np.ndarray | None,
@@ -463,25 +522,13 @@ def _make_grid(vdb: ModuleType, p: Path, data: np.ndarray, index_to_world: np.nd
 def _write_bytes(tmp: Path, payload: np.ndarray) -> None:
     with open(tmp, "wb") as f:
         f.write(payload.tobytes())
-        f.flush()
-        os.fsync(f.fileno())
 
 
 def _write_npy(tmp: Path, data: np.ndarray) -> None:
     with open(tmp, "wb") as f:  # a file object: np.save would append .npy to a bare name
         np.save(f, data, allow_pickle=False)
-        f.flush()
-        os.fsync(f.fileno())
 
 
-def _atomic_write(p: Path, write) -> None:
-    tmp = p.with_name(f".{p.name}.{secrets.token_hex(4)}.tmp")
-    try:
-        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))  # umask applies
-        write(tmp)
-        os.replace(tmp, p)
-    except BaseException as exc:
-        tmp.unlink(missing_ok=True)
-        if isinstance(exc, Exception) and not isinstance(exc, NeuvolError):
-            raise NeuvolError(f"{p}: could not write ({_one_line(exc)})") from exc
-        raise
+def _write_npz(tmp: Path, arrays: dict[str, np.ndarray]) -> None:
+    with open(tmp, "wb") as f:  # uncompressed: a hand-over file, read once, soon deleted
+        np.savez(f, **arrays)

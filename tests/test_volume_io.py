@@ -443,3 +443,52 @@ def test_vdb_write_rejects_non_affine_transform(tmp_path, vdb):
     with raises_naming(path, "affine"):
         write_volume(path, np.ones((2, 2, 2), np.float32), index_to_world=m)
     assert not path.exists()
+
+
+def test_npz_holds_a_whole_volume(tmp_path):
+    """The hand-over format between Blender (which has OpenVDB) and a training Python (which may
+    not): data, placement, grid name and the original file come back unchanged."""
+    m = np.eye(4)
+    m[:3, :3] = np.diag([0.5, 0.25, 2.0])
+    m[:3, 3] = [1.0, -2.0, 3.0]
+    for dtype in ("uint8", "int16", "float32", "float64"):
+        data = (np.arange(60).reshape(3, 4, 5) % 7).astype(dtype)
+        path = tmp_path / f"v_{dtype}.npz"
+        write_volume(path, Volume(data, m, source="/caches/smoke_0007.vdb"), grid_name="temperature")
+        back = read_volume(path)
+        assert back.data.dtype == data.dtype and np.array_equal(back.data, data)
+        np.testing.assert_array_equal(back.index_to_world, m)
+        assert back.grid_name == "temperature" and back.source == "/caches/smoke_0007.vdb"
+    empty = tmp_path / "empty.npz"
+    write_volume(empty, Volume(np.zeros((0, 0, 0), np.float32), m))
+    assert read_volume(empty, allow_empty=True).dims == (0, 0, 0)
+    with raises_naming(empty, "empty"):
+        read_volume(empty)
+
+
+def test_npz_damage_is_refused_before_allocating(tmp_path):
+    import zipfile
+
+    good = tmp_path / "good.npz"
+    write_volume(good, np.ones((4, 4, 4), np.float32))
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes(good.read_bytes()[:200])
+    with raises_naming(truncated, "truncated or not a valid .npz"):
+        read_volume(truncated)
+    # A header that claims 10^12 voxels in a tiny member: refused by size, nothing allocated.
+    huge = tmp_path / "huge.npz"
+    header = b"{'descr': '<f4', 'fortran_order': False, 'shape': (10000, 10000, 10000), }"
+    header += b" " * (117 - len(header)) + b"\n"
+    with zipfile.ZipFile(huge, "w") as z:
+        z.writestr("data.npy", b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header + b"\0" * 16)
+        z.writestr("index_to_world.npy", b"")
+    with raises_naming(huge, "does not match its size|not a valid"):
+        read_volume(huge)
+    pickled = tmp_path / "pickled.npz"
+    np.savez(pickled, data=np.array([object()], dtype=object), index_to_world=np.eye(4))
+    with raises_naming(pickled, "Python objects"):
+        read_volume(pickled)
+    foreign = tmp_path / "foreign.npz"
+    np.savez(foreign, x=np.ones(3))
+    with raises_naming(foreign, "not a neuvol volume"):
+        read_volume(foreign)

@@ -36,7 +36,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 WHEEL_CACHE = ROOT / ".whl"
 PYTHON_VERSION = "3.11"  # Blender 4.2 LTS to 5.0
-BUNDLED = ("numba==0.68.1", "llvmlite==0.50.0")
+BUNDLED = ("numba==0.68.1", "llvmlite==0.50.0", "openexr==3.5.3")
 
 # Blender platform -> (pip --platform, (prefix, suffix) a wheel's platform tag must have).
 # numba 0.68 has no macOS x64 wheel, and its arm64 wheel needs macOS 12.

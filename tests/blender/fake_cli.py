@@ -60,7 +60,8 @@ def main():
         f.write(b"fake asset")
     print(json.dumps({"event": "done", "psnr_db": 20.0 + done_epochs, "ratio": args.ratio, "asset_bytes": 10,
                       "original_bytes": 1000, "train_seconds": done_epochs * args.delay, "epochs": done_epochs,
-                      "output": args.output, "stopped_early": stop, **sequence}), flush=True)
+                      "output": args.output, "stopped": "cancelled" if stop else "epochs", **sequence}),
+          flush=True)
     return 0
 
 

@@ -196,10 +196,20 @@ def test_sequence_training_arguments_and_progress(blank, smoke_dir, tmp_path):
     s = obj.neuvol
     s.keyframe_every, s.train_every = 2, 2
     out = str(tmp_path / "plume.nvol")
-    args = ops_compress.training_args(obj, out, 200, 30, "cpu", 0)
-    assert args == ["compress", str(smoke_dir / "smoke_####.vdb"), "-o", out, "--ratio", "200", "--time-limit", "30",
-                    "--device", "cpu", "--progress", "jsonl", "--grid", "density", "--frames", "1-5",
+    folder = tmp_path / "handover"
+    folder.mkdir()
+    source, args = ops_compress.training_args(obj, out, 200, 30, "cpu", 0, folder)
+    # The training Python may have no OpenVDB: the frames are handed over as .npz files.
+    assert args == ["compress", str(folder / "smoke_####.npz"), "-o", out, "--ratio", "200", "--time-limit", "30",
+                    "--device", "cpu", "--progress", "jsonl", "--frames", "1-5",
                     "--keyframe-every", "2", "--train-every", "2"]
+    assert not any(folder.iterdir())  # written on the job's worker thread, not here
+    source.write_handover()
+    read_sequence = sys.modules[f"{MODULE}.core.sequence_io"].read_sequence
+    handed, original = read_sequence(args[1], frames=[1, 2, 3, 4, 5]), read_sequence(str(smoke_dir / "smoke_####.vdb"))
+    assert np.array_equal(handed.data, original.data) and handed.dims == original.dims
+    np.testing.assert_array_equal(handed.index_to_world, original.index_to_world)
+    assert handed.source == original.source and handed.paths == original.paths  # the asset names the VDBs
 
     job = training.TrainingJob([sys.executable, str(FAKE_CLI), *args]).start()
     statuses = []
@@ -210,7 +220,7 @@ def test_sequence_training_arguments_and_progress(blank, smoke_dir, tmp_path):
 
     s.source_frames = "1-7"
     with pytest.raises(NeuvolError, match="frame 6 is missing"):
-        ops_compress.training_args(obj, out, 200, 30, "cpu", 0)
+        ops_compress.training_args(obj, out, 200, 30, "cpu", 0, folder)
 
 
 def test_compress_then_decode_to_a_native_sequence_in_step(blank, smoke_dir, tmp_path):

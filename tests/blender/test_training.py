@@ -63,7 +63,7 @@ def test_cancel_stops_early_and_still_gets_the_saved_model(tmp_path):
     assert job.last_progress is not None
     job.cancel()
     result = job.wait(interval=0.01)
-    assert result["stopped_early"] is True and result["epochs"] < 100000
+    assert result["stopped"] == "cancelled" and result["epochs"] < 100000
     assert job.cancelled and out.is_file()
 
 
