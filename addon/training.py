@@ -1,10 +1,11 @@
 """Training in a separate process, watched from Blender without blocking it.
 
 Training needs PyTorch, which Blender's Python usually lacks, and takes minutes; so it runs as
-`python -m neuvol.core.cli compress ... --progress jsonl` in whichever Python has torch. That
-process prints one JSON object per line; SIGINT/SIGTERM make it stop early, save the best model
-so far and still print its final "done" line. Nothing here imports bpy: the modal operator and
-the blocking `execute` both drive a `TrainingJob` by calling `poll()`.
+`neuvol compress ... --progress jsonl` in the Training Python (`training_python.py`: which one,
+what it is handed, what it can do). That process prints one JSON object per line; SIGINT/SIGTERM
+make it stop early, save the best model so far and still print its final "done" line. Nothing
+here imports bpy: the modal operator and the blocking `execute` both drive a `TrainingJob` by
+calling `poll()`.
 """
 from __future__ import annotations
 

@@ -50,7 +50,7 @@ def training_input(obj, folder: Path) -> TrainingInput:
     s = obj.neuvol
     if not s.source_path:
         raise NeuvolError(f"{obj.name}: no source volume to compress (import one first)")
-    path = bpy.path.abspath(s.source_path)
+    path = os.path.normpath(bpy.path.abspath(s.source_path))
     ext = Path(path).suffix.lower()
     grid = s.source_grid or None
     if s.source_frames:

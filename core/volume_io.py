@@ -44,8 +44,8 @@ _RAW_NAME = re.compile(r"^(?P<name>.*?)_?(?P<x>\d+)x(?P<y>\d+)x(?P<z>\d+)(?:_(?P
 PathLike = Union[str, os.PathLike]
 
 _OPENVDB_MISSING = (
-    "reading/writing .vdb needs OpenVDB: install Blender's bpy module (pip install bpy==5.0.1) "
-    "or an openvdb Python module"
+    "reading/writing .vdb needs OpenVDB, and this Python has no OpenVDB module (outside Blender, "
+    "install Blender's bpy module: pip install bpy==5.0.1)"
 )
 
 
@@ -75,12 +75,12 @@ def _dataset_name(path: Path) -> str:
     return match["name"] if match is not None and match["name"] else path.stem
 
 
-def import_openvdb() -> ModuleType:
+def import_openvdb(path: PathLike | None = None) -> ModuleType:
     """The openvdb module: an installed one, else the copy bundled in Blender's bpy wheel.
 
     bpy ships openvdb in `bpy/<version>/python/lib/pythonX.Y/site-packages/`; we locate the bpy
     package with find_spec (which does not import it: importing bpy starts Blender) and import
-    openvdb from there.
+    openvdb from there. `path`: the file wanted, named in the error when there is no OpenVDB.
     """
     for name in ("openvdb", "pyopenvdb"):  # Blender before 4.4 names its module pyopenvdb
         try:
@@ -103,7 +103,7 @@ def import_openvdb() -> ModuleType:
                     return importlib.import_module("openvdb")
                 except ImportError:
                     continue
-    raise NeuvolError(_OPENVDB_MISSING)
+    raise NeuvolError(f"{path}: {_OPENVDB_MISSING}" if path is not None else _OPENVDB_MISSING)
 
 
 # ----------------------------------------------------------------------------------- reading
@@ -356,7 +356,7 @@ def _grid_kind(vdb: ModuleType, grid) -> np.dtype | None:
 
 
 def _read_vdb(p: Path, grid_name: str | None, allow_empty: bool = False) -> Volume:
-    vdb = import_openvdb()
+    vdb = import_openvdb(p)
     _check_vdb_layout(p)
     try:
         headers = vdb.readAllGridMetadata(str(p))
@@ -474,7 +474,7 @@ def write_volume(
         raise NeuvolError(f"{p}: is a directory")
 
     if ext == ".vdb":
-        vdb = import_openvdb()
+        vdb = import_openvdb(p)
         grid = _make_grid(vdb, p, data, index_to_world, grid_name)
         atomic_write(p, lambda tmp: vdb.write(str(tmp), grids=[grid]))
         return

@@ -1,5 +1,6 @@
 """`neuvol` end to end on real data, and every user mistake: exit 2, one line, nothing written."""
 import json
+import re
 import os
 import signal
 import subprocess
@@ -89,7 +90,7 @@ def _expect_error(capsys, argv, pattern, out: Path):
     assert code == 2
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("neuvol: error: "), err
-    assert pytest.importorskip("re").search(pattern, lines[0]), lines[0]
+    assert re.search(pattern, lines[0]), lines[0]
     assert not out.exists()
     assert not any(p.name.startswith(".") for p in out.parent.iterdir())  # no temp files left
 

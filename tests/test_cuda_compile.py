@@ -8,7 +8,9 @@ import json
 import numpy as np
 import pytest
 
-pytest.importorskip("cuda.bindings.nvrtc")
+from support.requirements import require_module  # noqa: E402
+
+require_module("cuda.bindings.nvrtc", "NVRTC compiles the CUDA kernels")
 
 from neuvol.core import cuda_backend as cb  # noqa: E402
 from neuvol.core.cli_cuda import add_commands  # noqa: E402

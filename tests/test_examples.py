@@ -5,13 +5,15 @@ from pathlib import Path
 
 import pytest
 
+from support.requirements import require_module
+
 from neuvol.core.volume_io import read_volume
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_python_api_example_compresses_decodes_and_renders(shared_data, tmp_path):
-    pytest.importorskip("torch")
+    require_module("torch")
     pattern = shared_data / "sequences/smoke_plume/vdb/smoke_####_64x96x64.vdb"
     run = subprocess.run([sys.executable, str(ROOT / "examples/python_api.py"), "--pattern", str(pattern),
                           "--frames", "20-27", "--time-limit", "2", "--time", "21.5", "--out", str(tmp_path)],

@@ -79,7 +79,6 @@ def test_user_mistakes_raise_neuvol_errors(tmp_path):
 
 
 def test_render_volume_and_compare_with_itself(tmp_path, capsys):
-    pytest.importorskip("neuvol.core.volume_io")
     out = tmp_path / "fuel.png"
     assert run(["render", str(FUEL), "-o", str(out), "--width", "32", "--height", "32"]) == 0
     assert load_png(out)[..., 3].max() > 0

@@ -8,6 +8,7 @@ from neuvol.core.errors import NeuvolError
 from neuvol.core.volume import Volume
 from neuvol.core import volume_io
 from neuvol.core.volume_io import import_openvdb, parse_raw_name, read_volume, write_volume
+from support.requirements import require
 
 
 @pytest.fixture(scope="module")
@@ -15,7 +16,7 @@ def vdb():
     try:
         return import_openvdb()
     except NeuvolError as exc:
-        pytest.skip(str(exc))
+        require(False, str(exc))
 
 
 @pytest.fixture
@@ -289,8 +290,7 @@ def test_import_openvdb_without_bpy():
     code = ("import sys; from neuvol.core.volume_io import import_openvdb; m = import_openvdb(); "
             "assert 'bpy' not in sys.modules; print(m.LIBRARY_VERSION)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    if "needs OpenVDB" in out.stderr:
-        pytest.skip("no OpenVDB here")
+    require("no OpenVDB module" not in out.stderr, "OpenVDB")
     assert out.returncode == 0, out.stderr
 
 
@@ -303,8 +303,12 @@ def test_missing_openvdb_says_how_to_install(monkeypatch, tmp_path):
                         lambda name: (_ for _ in ()).throw(ImportError(name)) if name == "openvdb"
                         else real_import(name))
     monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)
-    with pytest.raises(NeuvolError, match=r"needs OpenVDB: install Blender's bpy module \(pip install bpy=="):
+    with pytest.raises(NeuvolError, match=r"no OpenVDB module \(outside Blender, install Blender's bpy module: pip install bpy=="):
         import_openvdb()
+    path = tmp_path / "x.vdb"
+    path.write_bytes(b"x")
+    with raises_naming(path, "needs OpenVDB"):
+        read_volume(path)
 
 
 # ------------------------------------------------------------------------------- errors

@@ -4,7 +4,8 @@
     python tools/build_extension.py --output-dir DIR --no-wheels      # development zip
 
 Blender's Python has numpy but not numba, which the CPU evaluator (core/kernels_cpu.py) compiles
-with, so a release zip bundles the pinned numba and llvmlite wheels (BUNDLED) for its platform:
+with, nor OpenEXR (core/image_io.py), so a release zip bundles the pinned numba, llvmlite and
+openexr wheels (BUNDLED) for its platform:
 one zip per platform (`--split-platforms`), each carrying only its own wheels. The wheels are
 downloaded once with `pip download` into the ignored cache `.whl/` at the repo root. The committed
 blender_manifest.toml names no wheels (their file names carry platform tags that only pip knows),
@@ -133,7 +134,7 @@ def build(output_dir: str | os.PathLike, blender: str | None = None, wheels: boo
           platforms: list[str] | None = None, cache: Path = WHEEL_CACHE) -> list[Path]:
     """Build the zip(s) into output_dir, validate each, and return their paths.
 
-    wheels: one zip per platform with that platform's numba/llvmlite wheels; else one zip
+    wheels: one zip per platform with that platform's BUNDLED wheels; else one zip
     without them, built straight from the tree.
     """
     out = Path(output_dir).resolve()
@@ -170,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--platform", action="append", choices=sorted(PLATFORMS), dest="platforms",
                         help="build for this platform only (repeatable; default: all)")
     parser.add_argument("--no-wheels", action="store_true",
-                        help="one zip without numba/llvmlite, for a Blender whose Python has numba")
+                        help="one zip without the bundled wheels, for a Blender whose Python has them")
     parser.add_argument("--wheel-cache", type=Path, default=WHEEL_CACHE, help="where downloaded wheels are kept")
     args = parser.parse_args(argv)
     try:

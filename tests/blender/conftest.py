@@ -8,7 +8,7 @@ written to the real user's preferences or extension folders.
 """
 from __future__ import annotations
 
-import importlib.util
+import importlib
 import os
 import shutil
 import sys
@@ -17,10 +17,13 @@ from pathlib import Path
 
 import pytest
 
+from support.requirements import require, require_module
+from support.tools import load_tool
+
 _USER_DIR = tempfile.mkdtemp(prefix="neuvol-blender-user-")
 os.environ.setdefault("BLENDER_USER_RESOURCES", _USER_DIR)
 
-bpy = pytest.importorskip("bpy")
+bpy = require_module("bpy", "the Blender tests need the PyPI bpy module")
 
 ROOT = Path(__file__).resolve().parents[2]
 DATA = ROOT.parent / "shared" / "data" / "volumes"
@@ -33,16 +36,9 @@ def pytest_sessionfinish(session, exitstatus):
     shutil.rmtree(_USER_DIR, ignore_errors=True)
 
 
-def _builder():
-    spec = importlib.util.spec_from_file_location("build_extension", ROOT / "tools" / "build_extension.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.fixture(scope="session")
 def builder():
-    return _builder()
+    return load_tool("build_extension")
 
 
 @pytest.fixture(scope="session")
@@ -79,25 +75,19 @@ def blank(addon):
 
 def data_file(name: str) -> Path:
     path = DATA / name
-    if not path.is_file():
-        pytest.skip(f"shared data {path} not present")
+    require(path.is_file(), f"shared data {path}")
     return path
 
 
 def core_module(name: str):
-    """The installed extension's core submodule, or skip while core has not written it yet."""
-    try:
-        return importlib.import_module(f"{MODULE}.core.{name}")
-    except ModuleNotFoundError as err:
-        if err.name and err.name.endswith(f"core.{name}"):
-            pytest.skip(f"core.{name} does not exist yet")
-        raise
+    """The installed extension's own copy of a core submodule."""
+    return importlib.import_module(f"{MODULE}.core.{name}")
 
 
 @pytest.fixture(scope="session")
 def fuel_asset(tmp_path_factory) -> Path:
     """A small real asset (fuel 64x33x32, a few seconds of training), saved as .nvol."""
-    pytest.importorskip("torch")
+    require_module("torch")
     import numpy as np
 
     from neuvol.core.asset import save_asset

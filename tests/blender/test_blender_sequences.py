@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from support.requirements import require, require_module
+
 from conftest import FAKE_CLI, MODULE, ROOT, bpy
 
 pytestmark = pytest.mark.blender
@@ -26,8 +28,7 @@ def addon_module(name):
 
 def smoke_file(n: int) -> Path:
     path = SMOKE / f"smoke_{n:04d}_64x96x64.vdb"
-    if not path.is_file():
-        pytest.skip(f"shared data {path} not present")
+    require(path.is_file(), f"shared data {path}")
     return path
 
 
@@ -44,7 +45,7 @@ def smoke_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def plume_asset(smoke_dir, tmp_path_factory) -> Path:
     """A sequence asset of frames 1-5 (keyframes 1, 3, 5), one epoch through core's API."""
-    pytest.importorskip("torch")
+    require_module("torch")
     from neuvol.core.asset import save_asset
     from neuvol.core.compress import CompressSettings, compress_sequence
     from neuvol.core.sequence_io import read_sequence
@@ -224,7 +225,7 @@ def test_sequence_training_arguments_and_progress(blank, smoke_dir, tmp_path):
 
 
 def test_compress_then_decode_to_a_native_sequence_in_step(blank, smoke_dir, tmp_path):
-    pytest.importorskip("torch")
+    require_module("torch")
     from neuvol.core.volume_io import read_volume
 
     frames = addon_module("frames")

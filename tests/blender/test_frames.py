@@ -6,6 +6,8 @@ import sys
 import numpy as np
 import pytest
 
+from support.requirements import require_module
+
 from conftest import MODULE, bpy
 
 pytestmark = pytest.mark.blender
@@ -14,7 +16,7 @@ pytestmark = pytest.mark.blender
 @pytest.fixture(scope="module")
 def moving_blob(tmp_path_factory):
     """Two frames (source frames 10 and 14) of a blob moving along x, a few seconds of training."""
-    pytest.importorskip("torch")
+    require_module("torch")
     from neuvol.core.asset import save_asset
     from neuvol.core.compress import CompressSettings, compress_sequence
     from neuvol.core.sequence_io import VolumeSequence

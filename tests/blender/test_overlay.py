@@ -12,6 +12,7 @@ import pytest
 from mathutils import Matrix, Vector
 
 from conftest import MODULE, bpy
+from support.requirements import require_egl
 
 pytestmark = pytest.mark.blender
 
@@ -108,6 +109,7 @@ def test_a_changed_view_cancels_the_running_pass(addon):
 @pytest.fixture(scope="module")
 def gpu_ready(addon, tmp_path_factory):
     """Headless bpy has no GPU context until something renders; a 4x4 Workbench frame makes one."""
+    require_egl()
     bpy.ops.wm.read_homefile(app_template="", use_empty=True)
     scene = bpy.context.scene
     scene.render.engine = "BLENDER_WORKBENCH"

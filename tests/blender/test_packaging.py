@@ -26,8 +26,10 @@ def test_installed_from_the_zip_and_enabled(addon, extension_zip):
     assert ROOT not in installed.parents and installed != ROOT
     assert (installed / "core" / "volume.py").is_file()
     assert MODULE in bpy.context.preferences.addons
-    for op in ("import_volume", "compress", "render", "decode_to_volume"):
-        assert hasattr(bpy.ops.neuvol, op)
+    for op in ("import_volume", "compress", "cancel_compress", "render", "decode_to_volume", "check_training_python"):
+        getattr(bpy.ops.neuvol, op).get_rna_type()  # KeyError when not registered
+    with pytest.raises(KeyError):  # bpy.ops answers any name: only get_rna_type tells
+        bpy.ops.neuvol.no_such_operator.get_rna_type()
     assert "neuvol" in bpy.types.Object.bl_rna.properties
 
 

@@ -7,6 +7,8 @@ import sys
 import numpy as np
 import pytest
 
+from support.requirements import require_module
+
 from conftest import MODULE, bpy, core_module, data_file
 
 pytestmark = pytest.mark.blender
@@ -58,7 +60,7 @@ class SimpleProps:
 
 
 def test_compress_decode_and_cycles_render(blank, volume_io, tmp_path):
-    pytest.importorskip("torch")
+    require_module("torch")
     core_module("cli")
     path = data_file(FUEL)
     bpy.ops.neuvol.import_volume(filepath=str(path))

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -96,3 +97,40 @@ def test_bootstrap_binds_the_package_name_to_any_directory(tmp_path, package):
     assert event["package"] == f"{package}.core"
     assert event["file"] == str(root / "core" / "cli.py")
     assert event["argv"] == ["compress", "x.raw"]
+
+
+def test_handed_modules_fill_gaps_only(tmp_path):
+    """The child gets a handed module it lacks, from the folder named; its own modules win."""
+    from neuvol.addon.training import module_command
+
+    root = tmp_path / "pkg"
+    (root / "core").mkdir(parents=True)
+    (root / "__init__.py").write_text("")
+    (root / "core" / "__init__.py").write_text("")
+    (root / "core" / "probe.py").write_text(
+        "import json, handed_only_here\nprint(json.dumps({'handed': handed_only_here.WHERE, 'json': json.__file__}))\n")
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "handed_only_here.py").write_text("WHERE = 'site'\n")
+    (site / "json.py").write_text("raise ImportError('the handed json must never shadow the real one')\n")
+    out = subprocess.run(module_command(sys.executable, root, "core.probe", [], "neuvol",
+                                        {"handed_only_here": str(site), "json": str(site)}),
+                         capture_output=True, text=True, check=True).stdout
+    event = json.loads(out)
+    assert event["handed"] == "site" and str(site) not in event["json"]
+
+
+def test_check_python_reports_what_the_interpreter_imports(tmp_path):
+    from neuvol.addon.training import check_python
+    from neuvol.core.environment import PYTHON
+
+    root = Path(__file__).resolve().parents[2]
+    here = check_python(sys.executable, root)
+    assert here.can_train and here.torch and here.numba and here.python.startswith(".".join(map(str, PYTHON)))
+    missing = check_python(str(tmp_path / "python"), root)
+    assert not missing.can_train and missing.summary() == f"cannot train: {tmp_path / 'python'}: no such program"
+    broken = tmp_path / "broken"
+    broken.write_text("#!/bin/sh\necho 'this is not python' >&2\nexit 7\n")
+    broken.chmod(0o755)
+    report = check_python(str(broken), root)
+    assert report.summary() == f"cannot train: {broken} exited with status 7: this is not python"
