@@ -9,19 +9,21 @@ _registered: list = []
 
 
 def _modules():
-    from . import ops_compress, ops_decode, ops_import, ops_render, preferences, properties, ui
+    from . import (jobs, ops_compress, ops_decode, ops_files, ops_import, ops_render, preferences, properties,
+                   tf_presets, ui)
 
-    return (preferences, properties, ops_import, ops_compress, ops_decode, ops_render, ui)
+    return (preferences, properties, jobs, ops_import, ops_compress, ops_decode, ops_render, ops_files,
+            tf_presets, ui)
 
 
 def register() -> None:
     import bpy
 
-    from . import compat, frames, ops_compress, ops_import, overlay, properties, storage, training_input
+    from . import compat, frames, jobs, ops_files, ops_import, overlay, properties, storage, training_input
     from .package import user_dir
 
     compat.expose_bundled_modules()  # OpenVDB for .vdb reading and writing (Blender 4.5+)
-    training_input.remove_stale(user_dir("training"))
+    training_input.remove_stale(user_dir("blends"))
     for module in _modules():
         for cls in module.CLASSES:
             bpy.utils.register_class(cls)
@@ -29,19 +31,20 @@ def register() -> None:
     properties.register_properties()
     storage.register_handlers()
     frames.register_handlers()
+    jobs.register()
     overlay.register_overlay()
     bpy.types.TOPBAR_MT_file_import.append(ops_import.menu_import)
-    bpy.types.STATUSBAR_HT_header.append(ops_compress.draw_status)
+    bpy.types.TOPBAR_MT_file_external_data.append(ops_files.menu_external_data)
 
 
 def unregister() -> None:
     import bpy
 
-    from . import frames, ops_compress, ops_import, overlay, properties, storage, training_python
+    from . import frames, jobs, ops_files, ops_import, overlay, properties, storage, training_python
 
-    bpy.types.STATUSBAR_HT_header.remove(ops_compress.draw_status)
+    bpy.types.TOPBAR_MT_file_external_data.remove(ops_files.menu_external_data)
     bpy.types.TOPBAR_MT_file_import.remove(ops_import.menu_import)
-    ops_compress.kill_all()
+    jobs.unregister()
     overlay.unregister_overlay()
     frames.unregister_handlers()
     storage.unregister_handlers()

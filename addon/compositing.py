@@ -67,3 +67,22 @@ def composite_over_render(scene, image) -> None:
         source.location = over.location.x - 250, over.location.y - 200
         links.new(source.outputs["Image"], _over_inputs(over)[1])
     source.image = image
+
+
+def remove_composite(scene) -> None:
+    """Undo `composite_over_render`: the Alpha Over's background feeds the output again and our
+    nodes go (turning *Composite over Render* off)."""
+    tree = scene.compositing_node_group if COMPOSITOR_NODE_GROUP else scene.node_tree
+    if tree is None:
+        return
+    over, source = tree.nodes.get(OVER_NODE), tree.nodes.get(IMAGE_NODE)
+    if over is not None:
+        background = _over_inputs(over)[0]
+        upstream = background.links[0].from_socket if background.is_linked else None
+        targets = [link.to_socket for link in over.outputs[0].links]
+        tree.nodes.remove(over)
+        if upstream is not None:
+            for target in targets:
+                tree.links.new(upstream, target)
+    if source is not None:
+        tree.nodes.remove(source)

@@ -78,3 +78,13 @@ def active_neural_object(context):
     while obj is not None and not obj.neuvol.is_neural:
         obj = obj.parent
     return obj
+
+
+def not_editable(obj) -> str | None:
+    """Why an operator may not change the data-block `obj` (linked or overridden from a library),
+    else None."""
+    if obj.library is not None:
+        return f"{obj.name} is linked from {obj.library.filepath}: make it local to change it"
+    if obj.override_library is not None:
+        return f"{obj.name} is a library override: make it local to change it"
+    return None

@@ -13,11 +13,13 @@ import os
 
 import bpy
 
-from .frames import OFFSET_KEY, whole_frames
-from .objects import active_neural_object, native_volume_object, play_as_sequence
-from .package import user_dir
-from .placement import unit_index_to_world
+from . import jobs
+from .background import WorkerJob
 from .compat import BLEND_RELATIVE
+from .frames import OFFSET_KEY, whole_frames
+from .objects import active_neural_object, native_volume_object, not_editable, play_as_sequence
+from .package import cache_dir
+from .placement import unit_index_to_world
 from .renderers import point_sampler
 from .reporting import reports_errors
 from .sequences import plays_natively
@@ -25,12 +27,73 @@ from .storage import has_asset, load_object_asset
 
 
 def decoded_path(obj, sequence: bool = False) -> str:
-    """Next to the .blend (else in the user cache); a sequence in a folder of its own."""
+    """Next to the .blend (else in the file's cache); a sequence in a folder of its own."""
     name = bpy.path.clean_name(obj.name) + "_decoded"
-    base = os.path.dirname(bpy.data.filepath) if bpy.data.filepath else str(user_dir("cache"))
+    base = os.path.dirname(bpy.data.filepath) if bpy.data.filepath else str(cache_dir("decoded"))
     if sequence:
         return os.path.join(base, name, name + "_####.vdb")
     return os.path.join(base, name + ".vdb")
+
+
+def decode_job(obj, dims: tuple[int, int, int], filepath: str) -> jobs.Job:
+    """Decode `obj`'s asset into VDB file(s) on a worker thread, all files or none (Cancel stops it
+    and writes nothing); the native Volume object is made or updated when it is done."""
+    from ..core.decode_io import write_decoded
+    from ..core.errors import NeuvolError
+    from ..core.sequence_io import parse_pattern
+
+    asset = load_object_asset(obj)
+    if len(asset.keyframes) > 1:
+        text = filepath or decoded_path(obj, sequence=True)
+        pattern = parse_pattern(text)
+        if not plays_natively(pattern):
+            raise NeuvolError(f"{text}: Blender plays a VDB sequence only with the frame number right before "
+                              f"the extension (name_####.vdb)")
+        frames = whole_frames(asset)
+        outputs = [(pattern.path(n), float(n)) for n in frames]
+    else:
+        frames, outputs = None, [(filepath or decoded_path(obj), None)]
+    sampler = point_sampler(asset)
+
+    def work(job):
+        def progress(done: int, total: int) -> None:
+            job.check()
+            job.report(done / total, f"{done} of {total} files" if total > 1 else None)
+
+        os.makedirs(os.path.dirname(str(outputs[0][0])), exist_ok=True)
+        try:
+            write_decoded(asset, outputs, dims, normalised=True, index_to_world=unit_index_to_world(dims),
+                          sampler=sampler, progress=progress)
+        finally:
+            sampler.close()
+
+    def finish(job, obj) -> str:
+        path = str(outputs[0][0])
+        if obj is None:
+            return f"decoded {job.label} into {path} (its object is gone)"
+        decoded = _show(obj, path)
+        if frames is not None:
+            play_as_sequence(decoded.data, frames[0], frames[-1], float(obj.get(OFFSET_KEY, 0.0)))
+        else:
+            decoded.data.is_sequence = False
+        decoded.data.grids.load()
+        what = f"{len(frames)} frames " if frames is not None else ""
+        return f"Decoded {obj.name}: {what}{dims[0]}x{dims[1]}x{dims[2]} into {path}"
+
+    return jobs.Job("Decoding", obj.name, WorkerJob(work), finish=finish, object_uid=obj.session_uid)
+
+
+def _show(obj, path: str):
+    """The object's decoded Volume object, made on first use, now reading `path`."""
+    stored = bpy.path.relpath(path) if bpy.data.filepath else path
+    decoded = obj.neuvol.decoded
+    if decoded is not None and decoded.type == "VOLUME":
+        decoded.data.filepath = stored
+    else:
+        decoded = native_volume_object(bpy.context, f"{obj.name} decoded", stored, obj, in_unit_box=True)
+        decoded.data.materials.append(volume_material("Neural Volume Decoded"))
+        obj.neuvol.decoded = decoded
+    return decoded
 
 
 def volume_material(name: str):
@@ -61,10 +124,24 @@ class NEUVOL_OT_decode_to_volume(bpy.types.Operator):
                                        description="Where to write the VDB (a sequence: a pattern like "
                                                    "name_####.vdb); empty = next to the .blend")
 
+    wait: bpy.props.BoolProperty(name="Wait", default=True, options={"HIDDEN", "SKIP_SAVE"},
+                                 description="Block until the files are written (scripts); from the UI it "
+                                             "decodes in the background")
+
     @classmethod
     def poll(cls, context):
         obj = active_neural_object(context)
-        return obj is not None and has_asset(obj)
+        if obj is None or not has_asset(obj):
+            return False
+        why = not_editable(obj) or (f"{obj.name} is being decoded" if jobs.job_of(obj, "Decoding") else None)
+        if why:
+            cls.poll_message_set(why)
+            return False
+        return True
+
+    def invoke(self, context, event):
+        self.wait = False
+        return self.execute(context)
 
     @reports_errors
     def execute(self, context):
@@ -72,65 +149,13 @@ class NEUVOL_OT_decode_to_volume(bpy.types.Operator):
         asset = load_object_asset(obj)
         dims = tuple(self.resolution) if all(self.resolution) else (
             tuple(obj.neuvol.decode_resolution) if all(obj.neuvol.decode_resolution) else tuple(asset.dims))
-        if len(asset.keyframes) > 1:
-            path, frames = self._write_sequence(context, obj, asset, dims)
+        job = decode_job(obj, dims, bpy.path.abspath(self.filepath) if self.filepath else "")
+        if self.wait:
+            self.report({"INFO"}, jobs.run_blocking(job))
         else:
-            from ..core.decode_io import write_decoded
-
-            path, frames = bpy.path.abspath(self.filepath) if self.filepath else decoded_path(obj), None
-            sampler = point_sampler(asset)
-            try:
-                write_decoded(asset, [(path, None)], dims, normalised=True, index_to_world=unit_index_to_world(dims),
-                              sampler=sampler)
-            finally:
-                sampler.close()
-        decoded = self._show(context, obj, path)
-        if frames is not None:
-            play_as_sequence(decoded.data, frames[0], frames[-1], float(obj.get(OFFSET_KEY, 0.0)))
-        else:
-            decoded.data.is_sequence = False
-        decoded.data.grids.load()
-        what = f"{len(frames)} frames " if frames is not None else ""
-        self.report({"INFO"}, f"Decoded {obj.name}: {what}{dims[0]}x{dims[1]}x{dims[2]} into {path}")
+            jobs.start(job)
+            jobs.watch(context)
         return {"FINISHED"}
-
-    def _write_sequence(self, context, obj, asset, dims) -> tuple[str, list[int]]:
-        """One VDB per whole source frame; returns the first file and the frame numbers."""
-        from ..core.decode_io import write_decoded
-        from ..core.errors import NeuvolError
-        from ..core.sequence_io import parse_pattern
-
-        text = bpy.path.abspath(self.filepath) if self.filepath else decoded_path(obj, sequence=True)
-        pattern = parse_pattern(text)
-        if not plays_natively(pattern):
-            raise NeuvolError(f"{text}: Blender plays a VDB sequence only with the frame number right before "
-                              f"the extension (name_####.vdb)")
-        if not self.filepath:
-            os.makedirs(os.path.dirname(text), exist_ok=True)
-        frames = whole_frames(asset)
-        outputs = [(pattern.path(n), float(n)) for n in frames]
-        wm = context.window_manager
-        wm.progress_begin(0, len(frames))
-        sampler = point_sampler(asset)
-        try:
-            write_decoded(asset, outputs, dims, normalised=True, index_to_world=unit_index_to_world(dims),
-                          sampler=sampler, progress=lambda done, total: wm.progress_update(done))
-        finally:
-            sampler.close()
-            wm.progress_end()
-        return str(outputs[0][0]), frames
-
-    def _show(self, context, obj, path: str):
-        """The object's decoded Volume object, made on first use, now reading `path`."""
-        stored = bpy.path.relpath(path) if bpy.data.filepath else path
-        decoded = obj.neuvol.decoded
-        if decoded is not None and decoded.type == "VOLUME":
-            decoded.data.filepath = stored
-        else:
-            decoded = native_volume_object(context, f"{obj.name} decoded", stored, obj, in_unit_box=True)
-            decoded.data.materials.append(volume_material("Neural Volume Decoded"))
-            obj.neuvol.decoded = decoded
-        return decoded
 
 
 CLASSES = (NEUVOL_OT_decode_to_volume,)

@@ -21,24 +21,22 @@ import bpy
 import numpy as np
 from bpy_extras.io_utils import ImportHelper
 
-from . import compat
+from . import compat, jobs
+from .background import WorkerJob
 from .frames import OFFSET_KEY
 from .objects import create_neural_object, native_volume_object, play_as_sequence
-from .package import user_dir
+from .package import cache_dir
 from .placement import fitted_index_to_world, unit_index_to_world
 from .properties import DTYPES
 from .reporting import reports_errors
+from .storage import set_path
 from .sequences import (blender_frame_pattern, fluid_cache_pattern, fluid_cell_to_object, fluid_index_to_world,
                         neural_offset, plays_natively)
 
 
-def _relpath(path: str) -> str:
-    return bpy.path.relpath(path) if bpy.data.filepath else path
-
-
 def _record_source(obj, path: str, volume, grid: str) -> None:
     s = obj.neuvol
-    s.source_path = _relpath(path)
+    set_path(obj, "source_path", path)
     s.source_grid = grid
     s.source_dims = volume.dims
     dtype = str(volume.data.dtype)
@@ -51,7 +49,7 @@ def _record_sequence(obj, pattern: str, box) -> None:
     from ..core.sequence_io import format_frames
 
     s = obj.neuvol
-    s.source_path = _relpath(pattern)
+    set_path(obj, "source_path", pattern)
     s.source_frames = format_frames(box.frames)
     s.source_frame_count = len(box.frames)
     s.source_grid = box.grid_name if pattern.lower().endswith(".vdb") else ""
@@ -68,22 +66,49 @@ def _sequence_name(pattern: str) -> str:
     return stem.strip("_.- ") or Path(pattern).parent.name or "sequence"
 
 
-def _scan(pattern: str, frames: list[int] | None, **read):
+def _scan(pattern: str, frames: list[int] | None, progress=None, **read):
     from ..core.errors import NeuvolError
     from ..core.sequence_io import scan_sequence
 
-    box = scan_sequence(pattern, frames=frames, **read)
+    box = scan_sequence(pattern, frames=frames, progress=progress, **read)
     if len(box.frames) < 2:
         raise NeuvolError(f"{pattern}: a sequence needs at least two frames, found {len(box.frames)}")
     return box
 
 
+def scan_job(label: str, pattern: str, frames: list[int] | None, place, **read) -> jobs.Job:
+    """A sequence's frames are read one at a time to find their box (minutes for a long cache) on a
+    worker thread; `place(box)` then makes the objects on the main thread and returns the report."""
+    def work(job):
+        def progress(done: int, total: int) -> None:
+            job.check()
+            job.report(done / total, f"frame {done} of {total}")
+
+        return _scan(pattern, frames, progress=progress, **read)
+
+    return jobs.Job("Importing", label, WorkerJob(work), finish=lambda job, _obj: place(job.work.result))
+
+
+def run(operator, context, job: jobs.Job) -> set[str]:
+    """Blocking for scripts (`wait`), in the background from the UI."""
+    if operator.wait:
+        operator.report({"INFO"}, jobs.run_blocking(job))
+    else:
+        jobs.start(job)
+        jobs.watch(context)
+    return {"FINISHED"}
+
+
+WAIT = dict(name="Wait", default=True, options={"HIDDEN", "SKIP_SAVE"},
+            description="Block until a sequence is scanned (scripts); from the UI it is scanned in the background")
+
+
 def write_preview_vdb(volume, name: str) -> str:
-    """The original as a VDB in the unit box, in the user cache, for a native Volume object."""
+    """The original as a VDB in the unit box, in the file's cache, for a native Volume object."""
     from ..core.volume import Volume
     from ..core.volume_io import write_volume
 
-    target = user_dir("cache") / f"{bpy.path.clean_name(name)}_{volume.dims[0]}x{volume.dims[1]}x{volume.dims[2]}.vdb"
+    target = cache_dir("previews") / f"{bpy.path.clean_name(name)}_{volume.dims[0]}x{volume.dims[1]}x{volume.dims[2]}.vdb"
     data = np.asarray(volume.data, dtype=np.float32)
     write_volume(str(target), Volume(data, index_to_world=unit_index_to_world(volume.dims), grid_name="density"))
     return str(target)
@@ -127,6 +152,11 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
                                   description="Longest side of a .raw/.npy volume in scene units")
     show_original: bpy.props.BoolProperty(name="Show Original", default=True,
                                           description="Show the original as a native Volume object")
+    wait: bpy.props.BoolProperty(**WAIT)
+
+    def invoke(self, context, event):
+        self.wait = False
+        return super().invoke(context, event)
 
     def check(self, context):
         """File browser: prefill dims/type from a NAME_XxYxZ_DTYPE.raw name."""
@@ -149,11 +179,7 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
             return {"FINISHED"}
         source = self._sequence_source(paths)
         if source is not None:
-            obj = self._import_sequence(context, *source)
-            s = obj.neuvol
-            self.report({"INFO"}, f"Imported {obj.name}: {s.source_frame_count} frames ({s.source_frames}) in a "
-                                  f"{s.source_dims[0]}x{s.source_dims[1]}x{s.source_dims[2]} box")
-            return {"FINISHED"}
+            return run(self, context, self._sequence_job(context, *source))
         obj = self._import_file(context, paths[0])
         self.report({"INFO"}, f"Imported {obj.name} ({obj.neuvol.source_dims[0]}x{obj.neuvol.source_dims[1]}x{obj.neuvol.source_dims[2]})")
         return {"FINISHED"}
@@ -205,7 +231,7 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
             return self._import_array(context, path, name)
         raise NeuvolError(f"{path}: unsupported file type {ext!r} (expected .raw, .npy, .vdb or .nvol)")
 
-    def _import_sequence(self, context, pattern: str, frames: list[int] | None):
+    def _sequence_job(self, context, pattern: str, frames: list[int] | None) -> jobs.Job:
         from ..core.errors import NeuvolError
         from ..core.sequence_io import parse_pattern
         from ..core.volume import normalised_to_world
@@ -214,26 +240,34 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
         if ext not in (".raw", ".npy", ".vdb"):
             raise NeuvolError(f"{pattern}: a sequence is made of .raw, .npy or .vdb frames")
         raw = ext == ".raw"
-        box = _scan(pattern, frames, grid=self.grid or None, shape=tuple(self.dims) if raw and all(self.dims) else None,
-                    dtype=None if not raw or self.dtype == "auto" else self.dtype)
-        name = _sequence_name(pattern)
-        if ext == ".vdb":
-            n2w = box.normalised_to_world()
-        else:
-            n2w = normalised_to_world(box.dims, fitted_index_to_world(box.dims, self.size, context.scene.cursor.location))
-        obj = create_neural_object(context, name, n2w)
-        _record_sequence(obj, pattern, box)
-        offset = float(box.frames[0] - 1)  # scene frame 1 shows the first frame, as Blender's volume import does
-        obj[OFFSET_KEY] = offset
-        if self.show_original and ext == ".vdb":
-            parsed = parse_pattern(pattern)
-            original = native_volume_object(context, f"{name} original", str(parsed.path(box.frames[0])), obj,
-                                            in_unit_box=False)
-            original.data.display.density = 1.0
-            if plays_natively(parsed):  # else Blender would read another number as the frame: show the first
-                play_as_sequence(original.data, box.frames[0], box.frames[-1], offset)
-            obj.neuvol.original = original
-        return obj
+        name, size, cursor = _sequence_name(pattern), self.size, context.scene.cursor.location.copy()
+        show_original = self.show_original and ext == ".vdb"
+
+        def place(box) -> str:
+            context = bpy.context
+            if ext == ".vdb":
+                n2w = box.normalised_to_world()
+            else:
+                n2w = normalised_to_world(box.dims, fitted_index_to_world(box.dims, size, cursor))
+            obj = create_neural_object(context, name, n2w)
+            _record_sequence(obj, pattern, box)
+            offset = float(box.frames[0] - 1)  # scene frame 1 shows the first frame, as Blender's volume import does
+            obj[OFFSET_KEY] = offset
+            if show_original:
+                parsed = parse_pattern(pattern)
+                original = native_volume_object(context, f"{name} original", str(parsed.path(box.frames[0])), obj,
+                                                in_unit_box=False)
+                original.data.display.density = 1.0
+                if plays_natively(parsed):  # else Blender would read another number as the frame: show the first
+                    play_as_sequence(original.data, box.frames[0], box.frames[-1], offset)
+                obj.neuvol.original = original
+            s = obj.neuvol
+            return (f"Imported {obj.name}: {s.source_frame_count} frames ({s.source_frames}) in a "
+                    f"{s.source_dims[0]}x{s.source_dims[1]}x{s.source_dims[2]} box")
+
+        return scan_job(name, pattern, frames, place, grid=self.grid or None,
+                        shape=tuple(self.dims) if raw and all(self.dims) else None,
+                        dtype=None if not raw or self.dtype == "auto" else self.dtype)
 
     def _import_array(self, context, path, name):
         from ..core.volume import Volume
@@ -267,7 +301,7 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
 
         asset = load_asset(path)
         obj = create_neural_object(context, name, asset.normalised_to_world())
-        obj.neuvol.asset_path = _relpath(path)
+        set_path(obj, "asset_path", path)
         obj.neuvol.source_dims = asset.dims
         apply_asset_stats(obj, asset, os.path.getsize(path))
         frames = (asset.header.get("sequence") or {}).get("frames")
@@ -290,6 +324,12 @@ class NEUVOL_OT_from_volume_object(bpy.types.Operator):
         obj = context.active_object
         return obj is not None and obj.type == "VOLUME"
 
+    wait: bpy.props.BoolProperty(**WAIT)
+
+    def invoke(self, context, event):
+        self.wait = False
+        return self.execute(context)
+
     @reports_errors
     def execute(self, context):
         from ..core.errors import NeuvolError
@@ -299,20 +339,19 @@ class NEUVOL_OT_from_volume_object(bpy.types.Operator):
         volume = original.data
         if volume.packed_file is not None or not volume.filepath:
             raise NeuvolError(f"{original.name}: the volume has no VDB file on disk (unpack it first)")
-        path = bpy.path.abspath(volume.filepath)
+        path = os.path.normpath(bpy.path.abspath(volume.filepath, library=volume.library))
         volume.grids.load()
         grid = volume.grids[volume.grids.active_index].name if len(volume.grids) else ""
         if volume.is_sequence:
-            obj = self._from_sequence(context, original, path, grid)
-        else:
-            source = read_volume(path, grid=grid or None)
-            n2w = np.array(original.matrix_world) @ source.normalised_to_world()
-            obj = create_neural_object(context, original.name + " neural", n2w)
-            _record_source(obj, path, source, source.grid_name)
+            return run(self, context, self._sequence_job(original, path, grid))
+        source = read_volume(path, grid=grid or None)
+        n2w = np.array(original.matrix_world) @ source.normalised_to_world()
+        obj = create_neural_object(context, original.name + " neural", n2w)
+        _record_source(obj, path, source, source.grid_name)
         obj.neuvol.original = original
         return {"FINISHED"}
 
-    def _from_sequence(self, context, original, path: str, grid: str):
+    def _sequence_job(self, original, path: str, grid: str) -> jobs.Job:
         """The files the native sequence plays, at the scene frames it plays them."""
         from ..core.errors import NeuvolError
 
@@ -323,15 +362,21 @@ class NEUVOL_OT_from_volume_object(bpy.types.Operator):
             raise NeuvolError(f"{original.name}: a volume sequence whose file {Path(path).name} {why}")
         first, last = volume.frame_offset + 1, volume.frame_offset + volume.frame_duration
         frames = [n for n in sorted(pattern.matches()) if first <= n <= last]
-        box = _scan(pattern.text(), frames or [first], grid=grid or None)
-        obj = create_neural_object(context, original.name + " neural",
-                                   np.array(original.matrix_world) @ box.normalised_to_world())
-        _record_sequence(obj, pattern.text(), box)
-        obj[OFFSET_KEY] = float(neural_offset(volume.frame_start, volume.frame_offset))
-        if volume.sequence_mode in {"REPEAT", "PING_PONG"}:
-            self.report({"WARNING"}, f"{original.name}: the neural volume plays the sequence once and then holds "
-                                     f"the last frame; {volume.sequence_mode.replace('_', '-').lower()} is not followed")
-        return obj
+        uid, offset = original.session_uid, float(neural_offset(volume.frame_start, volume.frame_offset))
+        loop = volume.sequence_mode if volume.sequence_mode in {"REPEAT", "PING_PONG"} else ""
+
+        def place(box) -> str:
+            original = next(o for o in bpy.data.objects if o.session_uid == uid)
+            obj = create_neural_object(bpy.context, original.name + " neural",
+                                       np.array(original.matrix_world) @ box.normalised_to_world())
+            _record_sequence(obj, pattern.text(), box)
+            obj[OFFSET_KEY] = offset
+            obj.neuvol.original = original
+            note = (f"; it plays the sequence once and then holds the last frame ({loop.replace('_', '-').lower()} "
+                    f"is not followed)" if loop else "")
+            return f"Imported {obj.name}: {len(box.frames)} frames ({obj.neuvol.source_frames}){note}"
+
+        return scan_job(original.name, pattern.text(), frames or [first], place, grid=grid or None)
 
 
 class NEUVOL_OT_from_fluid_domain(bpy.types.Operator):
@@ -341,9 +386,15 @@ class NEUVOL_OT_from_fluid_domain(bpy.types.Operator):
     bl_label = "Neural Volume from Fluid Domain"
     bl_options = {"REGISTER", "UNDO"}
 
+    wait: bpy.props.BoolProperty(**WAIT)
+
     @classmethod
     def poll(cls, context):
         return fluid_domain(context.active_object) is not None
+
+    def invoke(self, context, event):
+        self.wait = False
+        return self.execute(context)
 
     @reports_errors
     def execute(self, context):
@@ -365,16 +416,20 @@ class NEUVOL_OT_from_fluid_domain(bpy.types.Operator):
         if len(frames) < 2:
             raise NeuvolError(f"{pattern.text()}: {len(frames)} baked frame(s) between the domain's cache start "
                               f"{d.cache_frame_start} and end {d.cache_frame_end}; a sequence needs two")
-        box = _scan(pattern.text(), frames, grid="density")
         cells = np.array(domain.matrix_world) @ fluid_cell_to_object(*_mesh_bounds(domain), domain.scale,
                                                                      d.resolution_max)
-        obj = create_neural_object(context, domain.name + " neural",
-                                   normalised_to_world(box.dims, fluid_index_to_world(box.index_to_world, cells)))
-        _record_sequence(obj, pattern.text(), box)
-        obj[OFFSET_KEY] = float(-d.cache_frame_offset)  # the domain shows cache frame f - offset at scene frame f
-        obj.neuvol.original = domain
-        self.report({"INFO"}, f"Imported {obj.name}: {len(box.frames)} cached frames ({obj.neuvol.source_frames})")
-        return {"FINISHED"}
+        uid, offset = domain.session_uid, float(-d.cache_frame_offset)  # the domain shows cache frame f - offset at f
+
+        def place(box) -> str:
+            domain = next(o for o in bpy.data.objects if o.session_uid == uid)
+            obj = create_neural_object(bpy.context, domain.name + " neural",
+                                       normalised_to_world(box.dims, fluid_index_to_world(box.index_to_world, cells)))
+            _record_sequence(obj, pattern.text(), box)
+            obj[OFFSET_KEY] = offset
+            obj.neuvol.original = domain
+            return f"Imported {obj.name}: {len(box.frames)} cached frames ({obj.neuvol.source_frames})"
+
+        return run(self, context, scan_job(domain.name, pattern.text(), frames, place, grid="density"))
 
 
 def fluid_domain(obj):

@@ -9,6 +9,8 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
+from . import jobs
+from .background import WorkerJob
 from .compositing import composite_over_render
 from .look import object_box, render_settings, scene_camera, transfer_function
 from .objects import active_neural_object
@@ -20,7 +22,10 @@ IMAGE_NAME = "Neural Volume Render"
 
 
 def store_image(rgba: np.ndarray, name: str = IMAGE_NAME):
-    """Put a (H, W, 4) premultiplied float image into a float Blender Image (created or resized)."""
+    """Put a (H, W, 4) premultiplied float image into a float Blender Image (created or resized),
+    packed into the .blend as EXR: a generated image is not saved, so after reopening the file
+    the compositor would put opaque black over the render; packed as PNG it would lose the
+    float values."""
     height, width = rgba.shape[:2]
     image = bpy.data.images.get(name)
     if image is None or image.size[0] != width or image.size[1] != height or not image.is_float:
@@ -30,7 +35,48 @@ def store_image(rgba: np.ndarray, name: str = IMAGE_NAME):
     image.alpha_mode = "PREMUL"
     image.pixels.foreach_set(np.ascontiguousarray(rgba[::-1], dtype=np.float32).ravel())
     image.update()
+    image.file_format = "OPEN_EXR"
+    image.pack()
     return image
+
+
+def render_job(context, obj, path: str) -> jobs.Job:
+    """The scene camera's view of `obj`, rendered on a worker thread (Esc or Cancel stops it and
+    nothing is stored); the image, EXR and composite are made when it is done."""
+    from ..core.image_io import save_exr
+    from .frames import object_time
+    from .renderers import asset_renderer
+
+    scene = context.scene
+    asset = load_object_asset(obj)
+    camera = scene_camera(scene, context.evaluated_depsgraph_get())
+    tf, settings, box, time = transfer_function(obj), render_settings(obj), object_box(obj), object_time(obj, scene)
+    renderer = asset_renderer(asset, "render")
+    scene_name = scene.name
+
+    def work(job):
+        def progress(_result, fraction) -> bool:
+            job.report(fraction, f"{int(100 * fraction)} %")
+            return not job.cancelled
+
+        result = renderer.render(camera, tf, settings, box, time, progress=progress)
+        job.check()
+        if path:
+            save_exr(path, result.rgba, result.depth)
+        return result
+
+    def finish(job, obj) -> str:
+        result = job.work.result
+        image = store_image(result.rgba)
+        message = (f"Rendered {job.label} into image '{image.name}' ({camera.width}x{camera.height}, "
+                   f"{result.seconds:.1f} s on the {renderer.backend.upper()})" + (f", {path}" if path else ""))
+        scene = bpy.data.scenes.get(scene_name)
+        if scene is not None and scene.neuvol.composite:
+            composite_over_render(scene, image)
+            message += ", composited over the render result"
+        return message
+
+    return jobs.Job("Rendering", obj.name, WorkerJob(work), finish=finish, object_uid=obj.session_uid)
 
 
 class NEUVOL_OT_render(bpy.types.Operator):
@@ -42,43 +88,34 @@ class NEUVOL_OT_render(bpy.types.Operator):
 
     filepath: bpy.props.StringProperty(name="EXR", subtype="FILE_PATH", options=BLEND_RELATIVE,
                                        description="Also write RGBA + depth to this EXR; empty = the scene's setting")
+    wait: bpy.props.BoolProperty(name="Wait", default=True, options={"HIDDEN", "SKIP_SAVE"},
+                                 description="Block until the image is rendered (scripts); from the UI it renders "
+                                             "in the background")
 
     @classmethod
     def poll(cls, context):
         obj = active_neural_object(context)
-        return obj is not None and context.scene.camera is not None and has_asset(obj)
+        if obj is None or context.scene.camera is None or not has_asset(obj):
+            return False
+        if jobs.job_of(obj, "Rendering") is not None:
+            cls.poll_message_set(f"{obj.name} is being rendered")
+            return False
+        return True
+
+    def invoke(self, context, event):
+        self.wait = False
+        return self.execute(context)
 
     @reports_errors
     def execute(self, context):
-        from .frames import object_time
-        from ..core.image_io import save_exr
-        from .renderers import asset_renderer
-
         obj = active_neural_object(context)
-        scene = context.scene
-        asset = load_object_asset(obj)
-        camera = scene_camera(scene, context.evaluated_depsgraph_get())
-        wm = context.window_manager
-        wm.progress_begin(0, 100)
-        try:
-            renderer = asset_renderer(asset, "render")
-            result = renderer.render(camera, transfer_function(obj), render_settings(obj), object_box(obj),
-                                     object_time(obj, scene),
-                                     progress=lambda _r, fraction: wm.progress_update(int(100 * fraction)) or True)
-        finally:
-            wm.progress_end()
-        image = store_image(result.rgba)
-        path = self.filepath or scene.neuvol.exr_path
-        message = (f"Rendered {obj.name} into image '{image.name}' ({camera.width}x{camera.height}, "
-                   f"{result.seconds:.1f} s on the {renderer.backend.upper()})")
-        if path:
-            path = bpy.path.abspath(path)
-            save_exr(path, result.rgba, result.depth)
-            message += f", {path}"
-        if scene.neuvol.composite:
-            composite_over_render(scene, image)
-            message += ", composited over the render result"
-        self.report({"INFO"}, message)
+        path = self.filepath or context.scene.neuvol.exr_path
+        job = render_job(context, obj, bpy.path.abspath(path) if path else "")
+        if self.wait:
+            self.report({"INFO"}, jobs.run_blocking(job))
+        else:
+            jobs.start(job)
+            jobs.watch(context)
         return {"FINISHED"}
 
 

@@ -1,26 +1,34 @@
 """Viewport preview: ray-march the compressed asset from the current 3D view.
 
-A POST_PIXEL draw handler shows, per region and neural object, the latest image a background
-thread rendered for the current view. Rendering is progressive: when the view (or a Look setting)
-changes, a coarse image (1/8 resolution) is rendered first; as long as nothing changes the next
-pass halves the scale until the full resolution is reached. The renderer is the CPU reference
-(numpy releases the GIL, so Blender stays responsive); the thread never touches bpy.
+A POST_VIEW draw handler shows, per region and neural object, the latest image a background
+thread rendered for the current view, depth-tested against the scene (`glsl/preview.*`: each
+pixel at the depth the renderer reports, so meshes in front hide it). Rendering is progressive:
+when anything it depends on changes (`view_key`: the view, the object's placement and Look
+settings, its colour ramp, the asset's content, the frame), a coarse image (1/8 resolution) is
+rendered first; as long as nothing changes the next pass halves the scale until the full
+resolution is reached. The renderer is the CPU reference (numpy releases the GIL, so Blender
+stays responsive); the thread never touches bpy. The timer that redraws while passes are due
+stops when none is, and previews no longer drawn (hidden objects, closed views) are dropped.
 """
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import bpy
 import numpy as np
 
 from .look import object_box, render_settings, transfer_function, view_camera
-from .storage import has_asset, load_object_asset
+from .storage import asset_version, has_asset, load_object_asset
 
 SCALES = (8, 4, 2, 1)
+FORGET_AFTER_S = 2.0  # a preview not drawn for this long is dropped
+GLSL = Path(__file__).resolve().parent.parent / "glsl"
 
 _handle = None
-_previews: dict[tuple[int, str], "Preview"] = {}
+_previews: dict[tuple[int, int], "Preview"] = {}
 _generation = [0]  # bumped by invalidate(): Look settings changed
 
 
@@ -31,8 +39,10 @@ class Preview:
     key: tuple = ()
     level: int = 0
     rgba: np.ndarray | None = None
-    texture: object = None
+    depth: np.ndarray | None = None
+    textures: tuple = ()
     texture_of: int = -1
+    drawn_at: float = 0.0
     thread: threading.Thread | None = None
     cancel: threading.Event = field(default_factory=threading.Event)
     serial: int = 0
@@ -58,24 +68,39 @@ class Preview:
 
     def _run(self, job, cancel) -> None:
         try:
-            rgba = job(lambda: not cancel.is_set())
+            result = job(lambda: not cancel.is_set())
         except Exception as e:  # noqa: BLE001 - on a worker thread nobody else would see it
             from .renderers import notice_once
 
             notice_once(f"viewport preview failed: {e}")
             self.level = len(SCALES)  # no more passes until the view or the object changes
             return
-        if rgba is not None and not cancel.is_set():
-            self.rgba = rgba
+        if result is not None and not cancel.is_set():
+            self.rgba, self.depth = result
             self.serial += 1
+
+    def pending(self) -> bool:
+        return self.busy() or self.texture_of != self.serial or self.level < len(SCALES)
+
+
+def _ramp_key(obj) -> tuple:
+    texture = obj.neuvol.transfer_function
+    if texture is None or texture.color_ramp is None:
+        return ()
+    ramp = texture.color_ramp
+    return (ramp.interpolation, ramp.color_mode, ramp.hue_interpolation,
+            tuple((e.position, tuple(e.color)) for e in ramp.elements))
 
 
 def view_key(region, region_3d, obj) -> tuple:
+    """Everything the preview image depends on: when any of it changes, the preview restarts."""
     from .frames import OFFSET_KEY
 
+    s = obj.neuvol
     return (region.width, region.height, tuple(map(tuple, region_3d.view_matrix)),
             tuple(map(tuple, region_3d.window_matrix)), tuple(map(tuple, obj.matrix_world)), _generation[0],
-            float(obj.get(OFFSET_KEY, 0.0)))
+            float(obj.get(OFFSET_KEY, 0.0)), _ramp_key(obj), asset_version(obj),
+            (s.mode, s.density_scale, s.step_size, s.iso_value, s.shading))
 
 
 def make_render_job(obj, region, region_3d):
@@ -94,25 +119,78 @@ def make_render_job(obj, region, region_3d):
     def for_scale(scale):
         def job(keep_going):
             result = renderer.render(cameras[scale], tf, settings, box, time, progress=lambda _r, _f: keep_going())
-            return result.rgba if result.complete else None
+            return (result.rgba, result.depth) if result.complete else None
         return job
 
     return for_scale
 
 
-def draw_rgba(rgba: np.ndarray, width: int, height: int, texture=None):
-    """Draw a (h, w, 4) premultiplied image stretched over the region; returns the GPU texture."""
-    import gpu
-    from gpu_extras.presets import draw_texture_2d
+_shader: list = []
 
-    if texture is None:
-        h, w = rgba.shape[:2]
-        flat = np.ascontiguousarray(rgba[::-1], dtype=np.float32).ravel()
-        texture = gpu.types.GPUTexture((w, h), format="RGBA32F", data=gpu.types.Buffer("FLOAT", flat.size, flat))
+
+def preview_shader():
+    """The depth-tested preview shader (glsl/preview.*), built once."""
+    if not _shader:
+        import gpu
+
+        info = gpu.types.GPUShaderCreateInfo()
+        interface = gpu.types.GPUStageInterfaceInfo("neuvol_preview")
+        interface.smooth("VEC2", "uv")
+        info.vertex_in(0, "VEC2", "pos")
+        info.vertex_out(interface)
+        info.sampler(0, "FLOAT_2D", "image")
+        info.sampler(1, "FLOAT_2D", "window_depth")
+        info.fragment_out(0, "VEC4", "color")
+        if hasattr(info, "depth_write"):  # Metal and Vulkan need gl_FragDepth declared (4.5+)
+            info.depth_write("ANY")
+        info.vertex_source((GLSL / "preview.vert").read_text())
+        info.fragment_source((GLSL / "preview.frag").read_text())
+        _shader.append(gpu.shader.create_from_info(info))
+    return _shader[0]
+
+
+def window_depth(depth: np.ndarray, projection) -> np.ndarray:
+    """The depth-buffer values ([0, 1], OpenGL's convention) of view depths under `projection`
+    (the view's window matrix); +inf (never reached the depth threshold) is the far plane, in
+    front of the world and behind every mesh."""
+    p = np.array(projection, dtype=np.float64)
+    d = np.asarray(depth, dtype=np.float64)
+    far = ~np.isfinite(d)
+    d = np.where(far, 1.0, d)
+    z = (p[2, 3] - p[2, 2] * d) / (p[3, 3] - p[3, 2] * d)  # clip z / clip w of (0, 0, -d, 1)
+    return np.where(far, 1.0, np.clip(z * 0.5 + 0.5, 0.0, 1.0)).astype(np.float32)
+
+
+def _textures(rgba: np.ndarray, depth: np.ndarray, projection):
+    import gpu
+
+    h, w = rgba.shape[:2]
+    colour = np.ascontiguousarray(rgba[::-1], dtype=np.float32).ravel()
+    z = np.ascontiguousarray(window_depth(depth, projection)[::-1]).ravel()
+    return (gpu.types.GPUTexture((w, h), format="RGBA32F", data=gpu.types.Buffer("FLOAT", colour.size, colour)),
+            gpu.types.GPUTexture((w, h), format="R32F", data=gpu.types.Buffer("FLOAT", z.size, z)))
+
+
+def draw_preview(rgba: np.ndarray, depth: np.ndarray, projection, textures=()) -> tuple:
+    """Draw a (h, w, 4) premultiplied image with its view depth over the whole framebuffer region,
+    depth-tested against what is drawn there (`projection`: the view's window matrix). Returns
+    the GPU textures, for reuse while the image and view are unchanged."""
+    import gpu
+    from gpu_extras.batch import batch_for_shader
+
+    textures = textures or _textures(rgba, depth, projection)
+    shader = preview_shader()
+    batch = batch_for_shader(shader, "TRI_STRIP", {"pos": ((-1, -1), (1, -1), (-1, 1), (1, 1))})
+    shader.bind()
+    shader.uniform_sampler("image", textures[0])
+    shader.uniform_sampler("window_depth", textures[1])
     gpu.state.blend_set("ALPHA_PREMULT")
-    draw_texture_2d(texture, (0, 0), width, height)
+    gpu.state.depth_test_set("LESS_EQUAL")
+    gpu.state.depth_mask_set(False)
+    batch.draw(shader)
+    gpu.state.depth_test_set("NONE")
     gpu.state.blend_set("NONE")
-    return texture
+    return textures
 
 
 def draw_callback() -> None:
@@ -124,7 +202,8 @@ def draw_callback() -> None:
         s = getattr(obj, "neuvol", None)
         if s is None or not s.is_neural or not s.show_overlay or not has_asset(obj):
             continue
-        preview = _previews.setdefault((region.as_pointer(), obj.name), Preview())
+        preview = _previews.setdefault((region.as_pointer(), obj.session_uid), Preview())
+        preview.drawn_at = time.monotonic()
         try:
             preview.request(view_key(region, region_3d, obj),
                             lambda scale: make_render_job(obj, region, region_3d)(scale))
@@ -132,23 +211,40 @@ def draw_callback() -> None:
             s.show_overlay = False
             print(f"neuvol: viewport preview of {obj.name} stopped: {err}")
             continue
+        _follow()
         if preview.rgba is None:
             continue
         if preview.texture_of != preview.serial:
-            preview.texture, preview.texture_of = None, preview.serial
-        preview.texture = draw_rgba(preview.rgba, region.width, region.height, preview.texture)
+            preview.textures, preview.texture_of = (), preview.serial
+        preview.textures = draw_preview(preview.rgba, preview.depth, region_3d.window_matrix, preview.textures)
+
+
+def _follow() -> None:
+    if not bpy.app.timers.is_registered(_tick):
+        bpy.app.timers.register(_tick, first_interval=0.2)
+
+
+def prune(now: float | None = None) -> None:
+    """Drop previews that were not drawn lately (the object was hidden, the view closed)."""
+    now = time.monotonic() if now is None else now
+    for key, preview in list(_previews.items()):
+        if now - preview.drawn_at > FORGET_AFTER_S:
+            preview.cancel.set()
+            del _previews[key]
 
 
 def _tick() -> float | None:
-    """Timer: redraw viewports while a preview pass is running or has just finished."""
+    """Timer: redraw viewports while a preview pass is running or due; stops when none is."""
     if _handle is None:
         return None
-    pending = any(p.busy() or p.texture_of != p.serial or p.level < len(SCALES) for p in _previews.values())
-    if pending and bpy.context.window_manager is not None:
-        for window in bpy.context.window_manager.windows:
-            for area in window.screen.areas:
-                if area.type == "VIEW_3D":
-                    area.tag_redraw()
+    prune()
+    if not any(p.pending() for p in _previews.values()):
+        return None
+    wm = bpy.context.window_manager
+    for window in wm.windows if wm is not None else ():
+        for area in window.screen.areas:
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
     return 0.2
 
 
@@ -160,8 +256,7 @@ def invalidate() -> None:
 def register_overlay() -> None:
     global _handle
     if _handle is None:
-        _handle = bpy.types.SpaceView3D.draw_handler_add(draw_callback, (), "WINDOW", "POST_PIXEL")
-        bpy.app.timers.register(_tick, first_interval=0.2, persistent=True)
+        _handle = bpy.types.SpaceView3D.draw_handler_add(draw_callback, (), "WINDOW", "POST_VIEW")
 
 
 def unregister_overlay() -> None:

@@ -5,8 +5,10 @@ lookup (preferences, user data, the training subprocess) derives from `__package
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
+import uuid
 from pathlib import Path
 
 ROOT_PACKAGE: str = __package__.rpartition(".")[0]
@@ -29,3 +31,26 @@ def user_dir(*parts: str) -> Path:
     path = base.joinpath(*parts)
     os.makedirs(path, exist_ok=True)
     return path
+
+
+_unsaved = [uuid.uuid4().hex[:12]]
+
+
+def cache_dir(*parts: str) -> Path:
+    """A cache folder of the open .blend's own (hand-over files, preview and decoded VDBs, assets
+    trained before the first save), so two files with a "fuel" object never share one: keyed by
+    the .blend's path, or while it is unsaved by a token that each new or opened file renews."""
+    import bpy
+
+    path = bpy.data.filepath
+    if path:
+        digest = hashlib.sha1(os.path.abspath(path).encode("utf-8")).hexdigest()[:10]
+        key = f"{bpy.path.clean_name(Path(path).stem)[:40]}-{digest}"
+    else:
+        key = f"unsaved-{_unsaved[0]}"
+    return user_dir("blends", key, *parts)
+
+
+def renew_unsaved_key(*_args) -> None:
+    """load_post: the next unsaved file gets cache folders of its own."""
+    _unsaved[0] = uuid.uuid4().hex[:12]

@@ -1,5 +1,5 @@
-"""Add-on preferences: which Python trains (and what it can do), the training device, and where
-neural volumes are rendered (core/backend.py's rule: CUDA when usable, else the CPU)."""
+"""Add-on preferences: which Python trains (and what it can do), and where neural volumes are
+rendered (core/backend.py's rule: CUDA when usable, else the CPU)."""
 from __future__ import annotations
 
 import bpy
@@ -16,13 +16,6 @@ class NeuvolPreferences(bpy.types.AddonPreferences):
         description="Python 3.11 with torch and numpy that runs training (numba comes from the "
                     "extension); empty: Blender's own Python",
         subtype="FILE_PATH",
-    )
-    device: bpy.props.EnumProperty(
-        name="Device",
-        items=[("auto", "Auto", "CUDA when available, else CPU"),
-               ("cpu", "CPU", "Train on the CPU"),
-               ("cuda", "CUDA", "Train on the GPU")],
-        default="auto",
     )
     render_device: bpy.props.EnumProperty(
         name="Render Device",
@@ -49,7 +42,6 @@ class NeuvolPreferences(bpy.types.AddonPreferences):
             row.label(text=report.summary(), icon="CHECKMARK" if report.can_train else "ERROR")
             if not report.can_train:
                 col.label(text=training_python.SETUP_HINT, icon="INFO")
-        layout.prop(self, "device")
         layout.prop(self, "render_device")
         for note in compat.notes():
             layout.label(text=note, icon="INFO")

@@ -20,6 +20,17 @@ def _embed_changed(self, context):
     sync_embedding(self.id_data)
 
 
+def _composite_changed(self, context):
+    from .compositing import composite_over_render, remove_composite
+    from .ops_render import IMAGE_NAME
+
+    image = bpy.data.images.get(IMAGE_NAME)
+    if not self.composite:
+        remove_composite(self.id_data)
+    elif image is not None:
+        composite_over_render(self.id_data, image)
+
+
 def _redraw(self, context):
     from . import overlay
 
@@ -27,7 +38,8 @@ def _redraw(self, context):
 
 
 class NeuvolObjectSettings(bpy.types.PropertyGroup):
-    is_neural: bpy.props.BoolProperty(name="Neural Volume", default=False)
+    is_neural: bpy.props.BoolProperty(name="Neural Volume", default=False,
+                                      description="This Empty carries a neural volume (its box is the volume's)")
 
     # Where the original came from (what `compress` trains on).
     source_path: bpy.props.StringProperty(name="Source", subtype="FILE_PATH", options=BLEND_RELATIVE,
@@ -38,10 +50,12 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
                                                         "as imported; empty for a single volume")
     source_frame_count: bpy.props.IntProperty(name="Frame Count", default=0, min=0,
                                               description="Number of source frames; 0 for a single volume")
-    source_grid: bpy.props.StringProperty(name="Grid", description="VDB grid that is compressed")
+    source_grid: bpy.props.StringProperty(name="Grid", description="VDB grid that is compressed (empty: "
+                                                                  "'density', or the only float grid)")
     source_dims: bpy.props.IntVectorProperty(name="Dimensions", size=3, min=1, default=(1, 1, 1),
                                              description="Voxels in x, y, z")
-    source_dtype: bpy.props.EnumProperty(name="Type", items=DTYPES, default="uint8")
+    source_dtype: bpy.props.EnumProperty(name="Type", items=DTYPES, default="uint8",
+                                         description="Voxel type of a .raw source")
     original: bpy.props.PointerProperty(name="Original", type=bpy.types.Object,
                                         description="Native Volume object showing the original")
     decoded: bpy.props.PointerProperty(name="Decoded", type=bpy.types.Object,
@@ -60,9 +74,9 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
                                      description="Upper bound on the asset size; 0 = no bound")
     time_limit: bpy.props.FloatProperty(name="Time Limit", default=60.0, min=1.0, unit="TIME_ABSOLUTE",
                                         description="Training time in seconds")
-    device: bpy.props.EnumProperty(name="Device", default="auto",
-                                   items=[("auto", "Auto", "CUDA when available, else CPU"),
-                                          ("cpu", "CPU", ""), ("cuda", "CUDA", "")])
+    device: bpy.props.EnumProperty(name="Device", default="auto", description="Where training runs",
+                                   items=[("auto", "Auto", "CUDA when the Training Python has it, else the CPU"),
+                                          ("cpu", "CPU", "Train on the CPU"), ("cuda", "CUDA", "Train on the GPU")])
     keyframe_every: bpy.props.IntProperty(name="Keyframe Every", default=10, min=1,
                                           description="Sequences: a latent grid every K-th source frame and at the "
                                                       "last; fewer keyframes leave more bytes per grid")
@@ -70,21 +84,24 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
                                        description="Sequences: train on every N-th frame and the keyframes; the "
                                                    "frames in between are interpolated")
 
-    # Training state and results (shown in the panel).
-    training: bpy.props.BoolProperty(name="Training", default=False)
-    progress: bpy.props.FloatProperty(name="Progress", default=0.0, min=0.0, max=1.0, subtype="FACTOR")
-    status: bpy.props.StringProperty(name="Status")
-    psnr_db: bpy.props.FloatProperty(name="PSNR", default=0.0, precision=2)
-    achieved_ratio: bpy.props.FloatProperty(name="Achieved Ratio", default=0.0, precision=1)
-    asset_bytes: bpy.props.IntProperty(name="Asset Bytes", default=0, min=0)
-    original_bytes: bpy.props.FloatProperty(name="Original Bytes", default=0.0, min=0.0)  # may exceed 2^31
-    train_seconds: bpy.props.FloatProperty(name="Training Time", default=0.0)
+    # The last training's outcome (shown in the panel; a running job's progress lives in jobs.py).
+    status: bpy.props.StringProperty(name="Status", description="How the last training ended")
+    psnr_db: bpy.props.FloatProperty(name="PSNR", default=0.0, precision=2,
+                                     description="Peak signal-to-noise ratio of the saved asset against the source, dB")
+    achieved_ratio: bpy.props.FloatProperty(name="Achieved Ratio", default=0.0, precision=1,
+                                            description="Source voxel bytes / asset file bytes")
+    asset_bytes: bpy.props.IntProperty(name="Asset Bytes", default=0, min=0, description="Size of the asset file")
+    original_bytes: bpy.props.FloatProperty(name="Original Bytes", default=0.0, min=0.0,  # may exceed 2^31
+                                            description="Voxel bytes of the source (all frames of a sequence)")
+    train_seconds: bpy.props.FloatProperty(name="Training Time", default=0.0, description="Seconds of training")
 
     # Look.
     transfer_function: bpy.props.PointerProperty(name="Transfer Function", type=bpy.types.Texture,
                                                  description="Texture whose color ramp maps density to color and opacity",
                                                  update=_redraw)
     mode: bpy.props.EnumProperty(name="Mode", default="dvr", update=_redraw,
+                                 description="Direct volume rendering through the transfer function, or the "
+                                             "first surface at the iso value",
                                  items=[("dvr", "DVR", "Direct volume rendering"),
                                         ("iso", "Iso", "First iso-surface hit")])
     density_scale: bpy.props.FloatProperty(name="Density Scale", default=1.0, min=0.0, soft_max=10.0,
@@ -92,7 +109,8 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
                                            update=_redraw)
     step_size: bpy.props.FloatProperty(name="Step", default=0.5, min=0.05, soft_max=4.0,
                                        description="Ray-marching step in voxels", update=_redraw)
-    iso_value: bpy.props.FloatProperty(name="Iso Value", default=0.5, min=0.0, max=1.0, update=_redraw)
+    iso_value: bpy.props.FloatProperty(name="Iso Value", default=0.5, min=0.0, max=1.0, update=_redraw,
+                                       description="Density (0 = data min, 1 = data max) of the surface in Iso mode")
     shading: bpy.props.BoolProperty(name="Shading", default=False, update=_redraw,
                                     description="Head-light shading in DVR mode")
     show_overlay: bpy.props.BoolProperty(name="Viewport Preview", default=False, update=_redraw,
@@ -106,7 +124,7 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
 class NeuvolSceneSettings(bpy.types.PropertyGroup):
     exr_path: bpy.props.StringProperty(name="EXR", subtype="FILE_PATH", options=BLEND_RELATIVE,
                                        description="Also write the neural render (RGBA + depth) here; empty = don't")
-    composite: bpy.props.BoolProperty(name="Composite over Render", default=False,
+    composite: bpy.props.BoolProperty(name="Composite over Render", default=False, update=_composite_changed,
                                       description="After Render Neural Volume, put its image in front of the "
                                                   "regular render result in the compositor (Alpha Over)")
 

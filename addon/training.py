@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from .background import JobError
+
 # Runs a module of the package (the CLI, or core.environment for the check) in another Python,
 # with the package name bound to the extension's own directory, whatever that directory is called.
 # The child imports the package under the SAME dotted name it has in Blender
@@ -228,7 +230,7 @@ class TrainingJob:
         """Ask the process to stop early; it saves its best model and still reports "done".
         Before the process started, it never starts."""
         with self._lock:
-            if not self.running:
+            if not self.running or self.cancelled:  # asked already: a second signal would be ignored anyway
                 return
             self.cancelled = True
             self.status = "stopping (keeping the best model so far)"
@@ -276,7 +278,7 @@ class TrainingJob:
             else:
                 time.sleep(interval)
         if self.error is not None:
-            raise TrainingError(self.error)
+            raise JobError(self.error)
         return self.result
 
     def _apply(self, event: dict) -> None:
@@ -298,10 +300,6 @@ class TrainingJob:
             return user[-1].removeprefix("neuvol: error:").strip()
         tail = lines[-1] if lines else "no output"
         return f"training process exited with status {code} without finishing: {tail}"
-
-
-class TrainingError(Exception):
-    """The training process failed; the message is the one line to show the user."""
 
 
 def _pump(stream, sink) -> None:

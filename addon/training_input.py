@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import bpy
+from .storage import resolve
 
 
 @dataclass
@@ -50,7 +50,7 @@ def training_input(obj, folder: Path) -> TrainingInput:
     s = obj.neuvol
     if not s.source_path:
         raise NeuvolError(f"{obj.name}: no source volume to compress (import one first)")
-    path = os.path.normpath(bpy.path.abspath(s.source_path))
+    path = str(resolve(obj, "source_path"))
     ext = Path(path).suffix.lower()
     grid = s.source_grid or None
     if s.source_frames:
@@ -75,9 +75,10 @@ def _read_directly(path: str, s, frames: str = "") -> TrainingInput:
                          dtype=s.source_dtype if raw else "")
 
 
-def remove_stale(root: Path, older_than_s: float = 86400.0) -> None:
-    """Hand-over folders a crashed Blender left behind (a running job's folder is younger)."""
-    for folder in root.iterdir() if root.is_dir() else ():
+def remove_stale(blends: Path, older_than_s: float = 86400.0) -> None:
+    """Hand-over folders a crashed Blender left in the per-.blend caches (`package.cache_dir`;
+    a running job's folder is younger)."""
+    for folder in blends.glob("*/training/*"):
         try:
             if folder.is_dir() and time.time() - folder.stat().st_mtime > older_than_s:
                 shutil.rmtree(folder, ignore_errors=True)

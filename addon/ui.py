@@ -3,10 +3,9 @@ from __future__ import annotations
 
 import bpy
 
-from . import compat
+from . import compat, jobs, tf_presets
 from .frames import OFFSET_KEY
 from .objects import active_neural_object
-from .ops_compress import JOBS
 from .ops_import import fluid_domain
 from .storage import embedded_bytes
 
@@ -74,10 +73,9 @@ class NEUVOL_PT_compress(_NeuralSubPanel, bpy.types.Panel):
         if s.source_frames:
             col.prop(s, "keyframe_every")
             col.prop(s, "train_every")
-        if obj.name in JOBS:
-            job = JOBS[obj.name]
-            layout.progress(factor=job.fraction, type="BAR", text=job.status)
-            layout.operator("neuvol.cancel_compress", icon="CANCEL")
+        job = jobs.job_of(obj, "Training")
+        if job is not None:
+            jobs.draw_progress(layout, job)
         else:
             layout.operator("neuvol.compress", icon="PLAY", text="Train")
             if s.status:
@@ -108,6 +106,7 @@ class NEUVOL_PT_look(_NeuralSubPanel, bpy.types.Panel):
         s = active_neural_object(context).neuvol
         layout.prop(s, "show_overlay")
         if s.transfer_function is not None:
+            tf_presets.draw_preset_row(layout)
             layout.template_color_ramp(s.transfer_function, "color_ramp", expand=True)
         col = layout.column()
         col.use_property_split = True
@@ -128,9 +127,18 @@ class NEUVOL_PT_output(_NeuralSubPanel, bpy.types.Panel):
         s = active_neural_object(context).neuvol
         layout.prop(context.scene.neuvol, "exr_path")
         layout.prop(context.scene.neuvol, "composite")
-        layout.operator("neuvol.render", icon="RENDER_STILL", text="Render Neural Volume")
+        obj = active_neural_object(context)
+        job = jobs.job_of(obj, "Rendering")
+        if job is not None:
+            jobs.draw_progress(layout, job)
+        else:
+            layout.operator("neuvol.render", icon="RENDER_STILL", text="Render Neural Volume")
         layout.prop(s, "decode_resolution")
-        layout.operator("neuvol.decode_to_volume", icon="VOLUME_DATA", text="Decode to Volume")
+        job = jobs.job_of(obj, "Decoding")
+        if job is not None:
+            jobs.draw_progress(layout, job)
+        else:
+            layout.operator("neuvol.decode_to_volume", icon="VOLUME_DATA", text="Decode to Volume")
 
 
 CLASSES = (NEUVOL_PT_main, NEUVOL_PT_compress, NEUVOL_PT_look, NEUVOL_PT_output)

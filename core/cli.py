@@ -13,6 +13,7 @@ import argparse
 import json
 import signal
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -104,43 +105,59 @@ def cmd_compress(args) -> int:
     reporter = {"bar": ProgressBar(), "jsonl": JsonLines(), "none": None}[args.progress]
     if args.progress == "bar" and (args.json or not sys.stderr.isatty()):
         reporter = None
-    stop = {"requested": False}
+    with stop_requests() as stopping:
+        try:
+            if sequence:
+                from .compress import compress_sequence
+
+                if args.progress == "bar" and not args.json:
+                    f = volume.frames
+                    print(f"{volume.source}: {len(f)} frames ({f[0]}-{f[-1]}) in a "
+                          f"{'x'.join(map(str, volume.dims))} box, {volume.nbytes} voxel bytes; a keyframe every "
+                          f"{settings.keyframe_every}, training on every {settings.train_every}", file=sys.stderr)
+                result = compress_sequence(volume, settings, progress=reporter, should_stop=stopping)
+            else:
+                result = compress(volume, settings, progress=reporter, should_stop=stopping)
+        finally:
+            if reporter is not None:
+                reporter.close()
+        save_asset(result.asset, out)
+        summary = {**result.summary(), "output": str(out), "input": args.input}
+        if args.progress == "jsonl":
+            JsonLines().emit({"event": "done", **summary})
+        elif args.json:
+            print(json.dumps(summary, indent=2))
+        else:
+            frames = "" if result.frames is None else \
+                f" pooled over {len(result.frames)} frames ({summary['trained_frames']} trained, {len(result.asset.keyframes)} keyframes)"
+            print(f"{out}: {summary['asset_bytes']} bytes, ratio 1:{result.ratio:.1f}, PSNR {result.psnr_db:.2f} dB{frames}, "
+                  f"{result.epochs} epochs in {result.train_seconds:.0f} s ({result.stopped})")
+    return 0
+
+
+STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGBREAK") if hasattr(signal, name))
+"""What asks a training run to stop early: Ctrl-C, a kill, and on Windows CTRL_BREAK_EVENT (what
+Blender's Cancel sends a child in its own process group)."""
+
+
+@contextmanager
+def stop_requests():
+    """Within the block, STOP_SIGNALS ask training to stop early (the yielded function tells);
+    the best model is still evaluated, saved and reported. Requests after the first are ignored
+    until the block ends, so pressing Cancel or Ctrl-C twice can never lose the model."""
+    requested = []
 
     def on_signal(signum, frame):
-        if stop["requested"]:  # second Ctrl-C: give up without saving
-            raise KeyboardInterrupt
-        stop["requested"] = True
+        if requested and sys.stderr.isatty():
+            print("neuvol: stopping: saving the best model first", file=sys.stderr)
+        requested.append(signum)
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS}
     try:
-        if sequence:
-            from .compress import compress_sequence
-
-            if args.progress == "bar" and not args.json:
-                f = volume.frames
-                print(f"{volume.source}: {len(f)} frames ({f[0]}-{f[-1]}) in a "
-                      f"{'x'.join(map(str, volume.dims))} box, {volume.nbytes} voxel bytes; a keyframe every "
-                      f"{settings.keyframe_every}, training on every {settings.train_every}", file=sys.stderr)
-            result = compress_sequence(volume, settings, progress=reporter, should_stop=lambda: stop["requested"])
-        else:
-            result = compress(volume, settings, progress=reporter, should_stop=lambda: stop["requested"])
+        yield lambda: bool(requested)
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        if reporter is not None:
-            reporter.close()
-    save_asset(result.asset, out)
-    summary = {**result.summary(), "output": str(out), "input": args.input}
-    if args.progress == "jsonl":
-        JsonLines().emit({"event": "done", **summary})
-    elif args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        frames = "" if result.frames is None else \
-            f" pooled over {len(result.frames)} frames ({summary['trained_frames']} trained, {len(result.asset.keyframes)} keyframes)"
-        print(f"{out}: {summary['asset_bytes']} bytes, ratio 1:{result.ratio:.1f}, PSNR {result.psnr_db:.2f} dB{frames}, "
-              f"{result.epochs} epochs in {result.train_seconds:.0f} s ({result.stopped})")
-    return 0
+        for s, handler in old.items():
+            signal.signal(s, handler)
 
 
 # -- info / decode / evaluate ----------------------------------------------------------------------

@@ -16,6 +16,7 @@ import re
 from dataclasses import dataclass, field
 from functools import reduce
 from pathlib import Path
+from typing import Callable
 from typing import Sequence as Seq
 
 import numpy as np
@@ -355,12 +356,16 @@ def scan_sequence(
     dtype: str | np.dtype | None = None,
     byteorder: str = "little",
     grid: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> SequenceBox:
     """The box `read_sequence` puts these frames in, reading one frame at a time, so that a long
-    cache is never held in memory whole (Blender imports it before a training process reads it)."""
+    cache is never held in memory whole (Blender imports it before a training process reads it).
+    progress(frames read, frames) is called after each frame (and may raise to stop the scan)."""
     pattern, listed = find_frames(source, frames)
     name = str(source) if Path(source).is_dir() else pattern.text()
     first = _read_frame(*listed[0], shape, dtype, byteorder, grid)
+    if progress is not None:
+        progress(1, len(listed))
     ref = np.asarray(first.index_to_world, dtype=np.float64)
     offsets, dims, nbytes = [np.zeros(3, dtype=np.int64)], [first.dims], [first.nbytes]
     for n, path in listed[1:]:
@@ -369,6 +374,8 @@ def scan_sequence(
         offsets.append(_lattice_offset(ref, v, n, listed[0][0]))
         dims.append(v.dims)
         nbytes.append(v.nbytes)
+        if progress is not None:
+            progress(len(dims), len(listed))
     box_dims, to_world, _ = _union_box(ref, offsets, dims, name)
     return SequenceBox([n for n, _ in listed], box_dims, to_world, name, first.grid_name, first.data.dtype, nbytes)
 

@@ -144,8 +144,10 @@ def test_damaged_asset_is_a_user_error(fuel_asset, tmp_path, capsys):
     assert not (tmp_path / "x.raw").exists()
 
 
-def test_interrupt_keeps_the_best_model_and_reports_done(tmp_path, shared_data):
-    """What the Blender add-on relies on: JSON lines, then SIGINT stops cleanly with a saved asset."""
+@pytest.mark.parametrize("signals", [1, 4], ids=["one", "repeated"])
+def test_interrupt_keeps_the_best_model_and_reports_done(tmp_path, shared_data, signals):
+    """What the Blender add-on relies on: JSON lines, then SIGINT stops cleanly with a saved asset;
+    an impatient second (third, ...) Cancel or Ctrl-C while it evaluates and saves changes nothing."""
     out = tmp_path / "stopped.nvol"
     proc = subprocess.Popen(
         [sys.executable, "-m", "neuvol.core.cli", "compress", str(shared_data / FUEL), "-o", str(out),
@@ -153,7 +155,9 @@ def test_interrupt_keeps_the_best_model_and_reports_done(tmp_path, shared_data):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     first = json.loads(proc.stdout.readline())
     assert first["event"] == "progress" and first["epoch"] == 1
-    proc.send_signal(signal.SIGINT)
+    for _ in range(signals):
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.05)
     rest, err = proc.communicate(timeout=120)
     records = [json.loads(line) for line in rest.splitlines()]
     assert proc.returncode == 0, err

@@ -3,37 +3,24 @@
 The extension is built with Blender's own builder (tools/build_extension.py), installed with
 Blender's extension operator into a throw-away repository and enabled, once per session; every
 test then starts from an empty file (`read_homefile`), so tests do not see each other's objects.
-Blender's user directory is pointed at a temporary folder before bpy is imported, so nothing is
-written to the real user's preferences or extension folders.
+Blender's user directory is pointed at a temporary folder before bpy is imported
+(`support/blender.py`), so nothing is written to the real user's preferences or extensions.
 """
 from __future__ import annotations
 
-import importlib
-import os
 import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 import pytest
 
-from support.requirements import require, require_module
+from support.blender import MODULE, REPO, USER_DIR, bpy, data_file
+from support.requirements import require_module
 from support.tools import load_tool
-
-_USER_DIR = tempfile.mkdtemp(prefix="neuvol-blender-user-")
-os.environ.setdefault("BLENDER_USER_RESOURCES", _USER_DIR)
-
-bpy = require_module("bpy", "the Blender tests need the PyPI bpy module")
-
-ROOT = Path(__file__).resolve().parents[2]
-DATA = ROOT.parent / "shared" / "data" / "volumes"
-REPO = "neuvol_test"
-MODULE = f"bl_ext.{REPO}.neuvol"
-FAKE_CLI = Path(__file__).with_name("fake_cli.py")
 
 
 def pytest_sessionfinish(session, exitstatus):
-    shutil.rmtree(_USER_DIR, ignore_errors=True)
+    shutil.rmtree(USER_DIR, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
@@ -73,15 +60,8 @@ def blank(addon):
     bpy.ops.wm.read_homefile(app_template="", use_empty=True)
 
 
-def data_file(name: str) -> Path:
-    path = DATA / name
-    require(path.is_file(), f"shared data {path}")
-    return path
 
 
-def core_module(name: str):
-    """The installed extension's own copy of a core submodule."""
-    return importlib.import_module(f"{MODULE}.core.{name}")
 
 
 @pytest.fixture(scope="session")

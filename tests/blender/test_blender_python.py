@@ -10,7 +10,7 @@ import textwrap
 
 import pytest
 
-from conftest import ROOT
+from support.blender import ROOT
 
 pytestmark = pytest.mark.blender
 

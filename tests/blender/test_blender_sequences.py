@@ -15,7 +15,7 @@ import pytest
 
 from support.requirements import require, require_module
 
-from conftest import FAKE_CLI, MODULE, ROOT, bpy
+from support.blender import FAKE_CLI, MODULE, ROOT, bpy
 
 pytestmark = pytest.mark.blender
 
@@ -212,11 +212,10 @@ def test_sequence_training_arguments_and_progress(blank, smoke_dir, tmp_path):
     np.testing.assert_array_equal(handed.index_to_world, original.index_to_world)
     assert handed.source == original.source and handed.paths == original.paths  # the asset names the VDBs
 
-    job = training.TrainingJob([sys.executable, str(FAKE_CLI), *args]).start()
     statuses = []
-    job.wait(interval=0.01, on_progress=lambda j: statuses.append(j.status))
-    assert statuses[-1].startswith("epoch 5/5 · 3 training frames · 25.0 dB")  # frames 1, 3, 5
-    ops_compress.finish_job(obj, job)
+    job = ops_compress.track(obj, training.TrainingJob([sys.executable, str(FAKE_CLI), *args]))
+    addon_module("jobs").run_blocking(job, on_progress=lambda w: statuses.append(w.status))
+    assert any(t.startswith("epoch 5/5 · 3 training frames · 25.0 dB") for t in statuses)  # frames 1, 3, 5
     assert s.status.startswith("done: 25.00 dB over 5 frames (3 keyframes)")
 
     s.source_frames = "1-7"

@@ -8,7 +8,7 @@ import pytest
 
 from support.requirements import require_module
 
-from conftest import MODULE, bpy
+from support.blender import MODULE, bpy
 
 pytestmark = pytest.mark.blender
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from mathutils import Matrix, Vector
 
-from conftest import MODULE, bpy
+from support.blender import MODULE, bpy
 from support.requirements import require_egl
 
 pytestmark = pytest.mark.blender
@@ -69,7 +69,7 @@ def test_progressive_passes_go_coarse_to_fine_and_restart_on_change(addon):
 
     def make_job(scale):
         started.append(scale)
-        return lambda keep_going: np.full((1, 1, 4), 1.0 / scale, dtype=np.float32)
+        return lambda keep_going: (np.full((1, 1, 4), 1.0 / scale, dtype=np.float32), np.ones((1, 1), np.float32))
 
     preview = overlay.Preview()
     for _ in range(10):
@@ -91,7 +91,7 @@ def test_a_changed_view_cancels_the_running_pass(addon):
     def slow(scale):
         def job(keep_going):
             gate.wait(5)
-            return np.zeros((1, 1, 4), dtype=np.float32) if keep_going() else None
+            return (np.zeros((1, 1, 4), np.float32), np.ones((1, 1), np.float32)) if keep_going() else None
         return job
 
     preview = overlay.Preview()
@@ -124,6 +124,21 @@ def gpu_ready(addon, tmp_path_factory):
     return gpu
 
 
+def _draw(gpu, overlay, rgba, depth, projection, scene_depth: float):
+    """Draw the preview into an offscreen buffer whose depth already holds `scene_depth` (a mesh
+    drawn there); the colour it ends up with."""
+    h, w = rgba.shape[:2]
+    offscreen = gpu.types.GPUOffScreen(w, h, format="RGBA32F")
+    with offscreen.bind():
+        fb = gpu.state.active_framebuffer_get()
+        fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=scene_depth)
+        overlay.draw_preview(rgba, depth, projection)
+        buf = fb.read_color(0, 0, w, h, 4, 0, "FLOAT")
+    offscreen.free()
+    buf.dimensions = w * h * 4
+    return np.array(buf, dtype=np.float32).reshape(h, w, 4)[::-1]  # framebuffer rows go bottom-up
+
+
 def test_preview_image_draws_into_a_framebuffer(gpu_ready):
     gpu = gpu_ready
     overlay = addon_module("overlay")
@@ -131,19 +146,57 @@ def test_preview_image_draws_into_a_framebuffer(gpu_ready):
     rgba = np.zeros((h, w, 4), dtype=np.float32)
     rgba[0, :, :] = (0.5, 0.25, 0.0, 0.5)  # top row: half-transparent orange, premultiplied
     rgba[h - 1, 0] = (0.0, 0.0, 1.0, 1.0)  # bottom-left pixel: opaque blue
-    offscreen = gpu.types.GPUOffScreen(w, h, format="RGBA32F")
-    with offscreen.bind():
-        fb = gpu.state.active_framebuffer_get()
-        fb.clear(color=(0.0, 0.0, 0.0, 0.0))
-        with gpu.matrix.push_pop(), gpu.matrix.push_pop_projection():
-            gpu.matrix.load_identity()
-            gpu.matrix.load_projection_matrix(_pixel_projection(w, h))
-            overlay.draw_rgba(rgba, w, h)
-        buf = fb.read_color(0, 0, w, h, 4, 0, "FLOAT")
-    offscreen.free()
-    buf.dimensions = w * h * 4
-    drawn = np.array(buf, dtype=np.float32).reshape(h, w, 4)[::-1]  # framebuffer rows go bottom-up
+    depth = np.full((h, w), 5.0, dtype=np.float32)
+    drawn = _draw(gpu, overlay, rgba, depth, Matrix.Identity(4), scene_depth=1.0)  # nothing drawn yet: far plane
     np.testing.assert_allclose(drawn, rgba, atol=1e-3)
+
+
+def test_preview_is_hidden_by_what_lies_in_front(gpu_ready):
+    """The preview is depth-tested: a mesh nearer than the volume hides it, one behind does not;
+    pixels that never reached the depth threshold sit at the far plane."""
+    gpu = gpu_ready
+    overlay = addon_module("overlay")
+    near, far = 0.1, 100.0
+    projection = Matrix(((1, 0, 0, 0), (0, 1, 0, 0), (0, 0, -(far + near) / (far - near), -2 * far * near / (far - near)),
+                         (0, 0, -1, 0)))
+
+    def window_depth(d):  # what a mesh at view depth d leaves in the depth buffer
+        clip = projection @ Vector((0.0, 0.0, -d, 1.0))
+        return clip.z / clip.w * 0.5 + 0.5
+
+    rgba = np.full((4, 4, 4), 0.5, dtype=np.float32)
+    depth = np.full((4, 4), 10.0, dtype=np.float32)
+    depth[:, 2:] = np.inf  # thin volume: never reached the threshold
+    behind = _draw(gpu, overlay, rgba, depth, projection, scene_depth=window_depth(20.0))
+    assert np.allclose(behind[:, :2], 0.5, atol=1e-3)  # the mesh is behind the volume: volume shows
+    assert np.allclose(behind[:, 2:], 0.0, atol=1e-3)  # faint pixels stay behind the mesh
+    in_front = _draw(gpu, overlay, rgba, depth, projection, scene_depth=window_depth(5.0))
+    assert np.allclose(in_front, 0.0, atol=1e-3)  # a mesh in front hides the whole volume
+    nothing = _draw(gpu, overlay, rgba, depth, projection, scene_depth=1.0)
+    assert np.allclose(nothing, 0.5, atol=1e-3)
+
+
+def test_previews_follow_everything_they_show_and_forget_hidden_views(blank, fuel_asset):
+    overlay = addon_module("overlay")
+    assert bpy.ops.neuvol.import_volume(filepath=str(fuel_asset)) == {"FINISHED"}
+    obj = blank.active_object
+    region, rv3d = fake_view(True)
+    key = overlay.view_key(region, rv3d, obj)
+    obj.neuvol.transfer_function.color_ramp.elements[1].color = (1.0, 0.0, 0.0, 1.0)  # the ramp, not a property
+    assert overlay.view_key(region, rv3d, obj) != key
+    key = overlay.view_key(region, rv3d, obj)
+    import os
+
+    stat = os.stat(fuel_asset)
+    os.utime(fuel_asset, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))  # retrained: the file changed
+    assert overlay.view_key(region, rv3d, obj) != key
+
+    stale = overlay.Preview(drawn_at=0.0)
+    fresh = overlay.Preview(drawn_at=100.0)
+    overlay._previews.update({(1, 1): stale, (1, 2): fresh})
+    overlay.prune(now=100.5)
+    assert (1, 1) not in overlay._previews and (1, 2) in overlay._previews and stale.cancel.is_set()
+    overlay._previews.clear()
 
 
 def _pixel_projection(w, h):

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import MODULE, ROOT, bpy
+from support.blender import MODULE, ROOT, bpy
 
 pytestmark = pytest.mark.blender
 

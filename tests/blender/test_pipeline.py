@@ -9,7 +9,7 @@ import pytest
 
 from support.requirements import require_module
 
-from conftest import MODULE, bpy, core_module, data_file
+from support.blender import MODULE, bpy, core_module, data_file
 
 pytestmark = pytest.mark.blender
 
@@ -70,8 +70,10 @@ def test_compress_decode_and_cycles_render(blank, volume_io, tmp_path):
     s = obj.neuvol
     assert s.asset_path == "//fuel.nvol" and (tmp_path / "fuel.nvol").is_file()
     assert s.asset_bytes == (tmp_path / "fuel.nvol").stat().st_size
-    assert s.achieved_ratio > 3 and s.psnr_db > 5 and not s.training and s.progress == 1.0
-    assert s.original.hide_render
+    assert s.achieved_ratio > 3 and s.psnr_db > 5 and s.status.startswith("done")
+    assert addon_module("jobs").job_of(obj) is None
+    # The original is hidden in the viewport after the first asset; renders stay the artist's choice.
+    assert s.original.hide_get() and not s.original.hide_render and not s.original.hide_viewport
 
     assert bpy.ops.neuvol.decode_to_volume(resolution=(16, 12, 8)) == {"FINISHED"}
     decoded = s.decoded

@@ -8,7 +8,7 @@ import shutil
 import numpy as np
 import pytest
 
-from conftest import MODULE, bpy
+from support.blender import MODULE, bpy
 
 pytestmark = pytest.mark.blender
 
@@ -100,8 +100,8 @@ def test_asset_survives_save_and_reload_external_and_embedded(blank, fuel_asset,
     package = addon_module("package")
     obj = import_asset(fuel_asset)
     name = obj.name
-    # A freshly trained asset lives in the user directory until the .blend is saved.
-    cached = package.user_dir("assets") / "trained.nvol"
+    # A freshly trained asset lives in the unsaved file's cache until the .blend is saved.
+    cached = package.cache_dir("assets") / "trained.nvol"
     shutil.copy(fuel_asset, cached)
     obj.neuvol.asset_path = str(cached)
     obj.neuvol.embed = True
@@ -119,11 +119,14 @@ def test_asset_survives_save_and_reload_external_and_embedded(blank, fuel_asset,
     assert obj.neuvol.asset_path == "//trained.nvol" and storage.asset_file(obj).is_file()
     assert storage.embedded_bytes(obj) == fuel_asset.read_bytes()
 
-    # The .blend travels alone: the embedded copy still decodes.
+    # A copy of the .blend elsewhere still finds the asset (the recorded absolute path) ...
     moved = tmp_path / "elsewhere.blend"
     shutil.copy(blend, moved)
     bpy.ops.wm.open_mainfile(filepath=str(moved))
     obj = bpy.data.objects[name]
+    assert storage.asset_file(obj) == blend.parent / "trained.nvol"
+    # ... and when the .blend travels alone, the embedded copy still decodes.
+    (blend.parent / "trained.nvol").rename(tmp_path / "gone.nvol")
     assert not storage.asset_file(obj).exists()
     asset = storage.load_object_asset(obj)
     assert tuple(asset.dims) == (64, 33, 32)

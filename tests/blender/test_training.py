@@ -10,8 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from conftest import FAKE_CLI
-from neuvol.addon.training import (TrainingError, TrainingJob, cli_command, compress_args, format_progress,
+from support.blender import FAKE_CLI
+from neuvol.addon.background import JobError
+from neuvol.addon.training import (TrainingJob, cli_command, compress_args, format_progress,
                                    parse_event)
 
 
@@ -70,13 +71,13 @@ def test_cancel_stops_early_and_still_gets_the_saved_model(tmp_path):
 
 def test_user_error_becomes_the_clis_one_line_message(tmp_path):
     job = TrainingJob(fake(source="bad.raw", output=str(tmp_path / "a.nvol"))).start()
-    with pytest.raises(TrainingError, match=r"^bad\.raw: not a volume$"):
+    with pytest.raises(JobError, match=r"^bad\.raw: not a volume$"):
         job.wait(interval=0.01)
 
 
 def test_a_crash_without_done_is_an_error_with_its_status():
     job = TrainingJob([sys.executable, "-c", "import sys; print('boom', file=sys.stderr); sys.exit(3)"]).start()
-    with pytest.raises(TrainingError, match="status 3.*boom"):
+    with pytest.raises(JobError, match="status 3.*boom"):
         job.wait(interval=0.01)
 
 

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import importlib
 import sys
+from types import SimpleNamespace
 
 import pytest
 
-from conftest import FAKE_CLI, MODULE, bpy, data_file
+from support.blender import FAKE_CLI, MODULE, bpy, data_file
 from support import drawing
 
 pytestmark = pytest.mark.blender
@@ -61,20 +62,24 @@ def test_panels_through_import_training_and_result(blank, tmp_path):
     assert ("operator", "neuvol.compress") in drawn["NEUVOL_PT_compress"].lines
     assert ("color_ramp", "color_ramp") in drawn["NEUVOL_PT_look"].lines
 
-    ops_compress, training = addon_module("ops_compress"), addon_module("training")
+    ops_compress, training, jobs = addon_module("ops_compress"), addon_module("training"), addon_module("jobs")
     args = training.compress_args("vol.raw", str(tmp_path / "a.nvol"), 50, 5, "cpu")
-    job = training.TrainingJob([sys.executable, str(FAKE_CLI), *args, "--epochs", "100000", "--delay", "0.01"]).start()
-    ops_compress.JOBS[obj.name] = job
+    work = training.TrainingJob([sys.executable, str(FAKE_CLI), *args, "--epochs", "100000", "--delay", "0.01"])
+    job = jobs.start(ops_compress.track(obj, work))
     try:
-        while job.last_progress is None:
-            job.poll()
+        while work.last_progress is None:
+            work.poll()
         compress = draw_panels(blank)["NEUVOL_PT_compress"]
-        assert ("operator", "neuvol.cancel_compress") in compress.lines
+        assert ("operator", "neuvol.cancel_job") in compress.lines
         assert any(k == "progress" and t.startswith("epoch") for k, t in compress.lines)
+        status = drawing.Layout(bpy)
+        jobs.draw_status(SimpleNamespace(layout=status), blank)
+        assert any(t.startswith(f"Training {obj.name}: epoch") for k, t in status.lines if k == "progress")
     finally:
-        job.cancel()
-        job.wait(interval=0.01)
-        ops_compress.finish_job(obj, job)
+        jobs.cancel(job)
+        work.wait(interval=0.01)
+        jobs.tick()  # what the timer does: finishes the job on the main thread
+    assert job.id not in jobs.JOBS
     compress = draw_panels(blank)["NEUVOL_PT_compress"]
     assert any(t.startswith("stopped early") for t in compress.texts()), compress.texts()
     assert any(t.startswith("Ratio ") for t in compress.texts())

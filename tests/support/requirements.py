@@ -19,7 +19,7 @@ def require(condition: bool, what: str) -> None:
     if not condition:
         if CI:
             pytest.fail(f"CI=true requires {what}", pytrace=False)
-        pytest.skip(what)
+        pytest.skip(what, allow_module_level=True)
 
 
 def require_module(name: str, why: str = ""):

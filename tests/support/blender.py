@@ -1,0 +1,37 @@
+"""The real `bpy` module for the Blender tests, and what they share besides fixtures.
+
+Blender's user directory is pointed at a temporary folder before bpy is imported, so nothing is
+written to the real user's preferences or extension folders; tests/blender/conftest.py removes it
+at the end of the session. Imported as `support.blender` (never `from conftest import`: several
+conftest.py files share that name).
+"""
+from __future__ import annotations
+
+import importlib
+import os
+import tempfile
+from pathlib import Path
+
+from .requirements import require, require_module
+
+USER_DIR = tempfile.mkdtemp(prefix="neuvol-blender-user-")
+os.environ.setdefault("BLENDER_USER_RESOURCES", USER_DIR)
+
+bpy = require_module("bpy", "the Blender tests need the PyPI bpy module")
+
+ROOT = Path(__file__).resolve().parents[2]
+DATA = ROOT.parent / "shared" / "data" / "volumes"
+REPO = "neuvol_test"
+MODULE = f"bl_ext.{REPO}.neuvol"
+FAKE_CLI = ROOT / "tests" / "blender" / "fake_cli.py"
+
+
+def data_file(name: str) -> Path:
+    path = DATA / name
+    require(path.is_file(), f"shared data {path}")
+    return path
+
+
+def core_module(name: str):
+    """The installed extension's own copy of a core submodule."""
+    return importlib.import_module(f"{MODULE}.core.{name}")
