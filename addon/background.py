@@ -76,6 +76,10 @@ class WorkerJob:
             self.cancelled = True
             self.status = "cancelling"
 
+    def kill(self) -> None:
+        """Stop as soon as the work checks (a thread cannot be killed; it is a daemon)."""
+        self.cancel()
+
     def close(self) -> None:
         if self.running:
             self.cancel()

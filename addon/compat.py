@@ -9,6 +9,7 @@ number, so a point release that adds or drops a feature is handled by what it ha
 | OpenVDB Python module | `pyopenvdb` (not in the PyPI `bpy`) | `openvdb`, after `expose_bundled_modules()` | same |
 | compositor | `scene.node_tree`, Composite node | same | `scene.compositing_node_group`, Group Output |
 | EEVEE engine id | `BLENDER_EEVEE_NEXT` | same | `BLENDER_EEVEE` |
+| a new material's node tree | after `use_nodes = True` | same | always (the flag is deprecated) |
 
 `notes()` gives the one-line notes the panel shows where this Blender lacks something.
 """
@@ -24,6 +25,14 @@ refuses to register a property that names it."""
 
 COMPOSITOR_NODE_GROUP: bool = "compositing_node_group" in bpy.types.Scene.bl_rna.properties
 """5.0 keeps the compositor in a node group ending in a Group Output; 4.2-4.5 in scene.node_tree."""
+
+
+def node_material(name: str):
+    """A new material with a node tree (5.0 materials always have one; before, use_nodes makes it)."""
+    material = bpy.data.materials.new(name)
+    if material.node_tree is None:
+        material.use_nodes = True
+    return material
 
 
 def eevee_engine() -> str:

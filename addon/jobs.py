@@ -60,17 +60,32 @@ def job_of(obj, kind: str | None = None) -> Job | None:
 
 
 def _complete(job: Job) -> str:
-    """Close the job and apply its outcome; the report line, or NeuvolError for a failure."""
+    """Close the job and apply its outcome; the report line, or NeuvolError for a failure. A job
+    whose file was closed applies nothing to the file open now."""
     from ..core.errors import NeuvolError
 
     JOBS.pop(job.id, None)
     job.work.close()
+    if job.orphaned:
+        outcome = job.work.error or "done"
+        raise NeuvolError(f"{job.title()}: {outcome} after its file was closed")
     obj = object_of(job)
     if job.work.error is not None:
         if job.failed is not None:
             job.failed(job, obj)
         raise NeuvolError(f"{job.title()}: {job.work.error}")
     return job.finish(job, obj)
+
+
+def _in_window(call):
+    """Run `call` with a window's context (a timer has none, so `context.view_layer` would be the
+    scene's first view layer instead of the one the artist works in)."""
+    wm = bpy.context.window_manager
+    window = wm.windows[0] if wm is not None and wm.windows else None
+    if window is None:
+        return call()
+    with bpy.context.temp_override(window=window):
+        return call()
 
 
 def run_blocking(job: Job, on_progress: Callable | None = None) -> str:
@@ -111,15 +126,22 @@ def tick() -> float | None:
         job.work.poll()
         if job.work.running:
             continue
+        title, orphaned = job.title(), job.orphaned
         try:
-            message, kind = _complete(job), "INFO"
+            message, kind = _in_window(lambda: _complete(job)), "INFO"
         except NeuvolError as err:
             message, kind = str(err), "INFO" if job.work.cancelled else "ERROR"
-        if job.orphaned:
-            print(f"neuvol: {message} (its file was closed)")
+        except Exception as err:  # noqa: BLE001 - a bug in a finish must not stop the timer for every other job
+            import traceback
+
+            traceback.print_exc()
+            message, kind = f"{title}: failed: {' '.join(str(err).split()) or type(err).__name__}", "ERROR"
+        if orphaned:
+            print(f"neuvol: {message}")
             continue
         report(kind, message)
-        _undo_push(f"{job.title()}: done")
+        if kind == "INFO":
+            _undo_push(f"{title}: done")
     redraw()
     return INTERVAL if JOBS else None
 
@@ -130,16 +152,20 @@ def cancel(job: Job) -> None:
 
 @bpy.app.handlers.persistent
 def cancel_all_on_load(*_args) -> None:
-    """load_pre: the old file's objects go away; training still saves its best model."""
+    """load_pre: the old file's objects go away; training still saves its best model. Blender
+    drops modal handlers with the file, so the Esc watcher starts again with the next job."""
+    NEUVOL_OT_watch_jobs._running = False
     for job in JOBS.values():
         job.orphaned = True
         job.work.cancel()
 
 
 def kill_all() -> None:
-    """Unregister: stop everything now (training does not get to save)."""
+    """Unregister or quit: stop everything now (training does not get to save), without waiting
+    for a preparation that may be checking a slow interpreter."""
+    NEUVOL_OT_watch_jobs._running = False
     for job in list(JOBS.values()):
-        job.work.close()
+        job.work.kill()
     JOBS.clear()
     if bpy.app.timers.is_registered(tick):
         bpy.app.timers.unregister(tick)
@@ -259,6 +285,9 @@ class NEUVOL_OT_watch_jobs(bpy.types.Operator):
             return {"RUNNING_MODAL"}  # this Esc was for the job
         return {"PASS_THROUGH"}
 
+    def cancel(self, context):
+        NEUVOL_OT_watch_jobs._running = False  # Blender dropped the handler (file load, window closed)
+
 
 def watch(context) -> None:
     """From an operator's invoke: let Esc reach the jobs while any runs."""
@@ -285,12 +314,18 @@ CLASSES = (NEUVOL_OT_report, NEUVOL_OT_cancel_job, NEUVOL_OT_watch_jobs)
 
 
 def register() -> None:
+    import atexit
+
     if cancel_all_on_load not in bpy.app.handlers.load_pre:
         bpy.app.handlers.load_pre.append(cancel_all_on_load)
     bpy.types.STATUSBAR_HT_header.append(draw_status)
+    atexit.register(kill_all)  # quitting Blender must not leave training processes behind
 
 
 def unregister() -> None:
+    import atexit
+
+    atexit.unregister(kill_all)
     bpy.types.STATUSBAR_HT_header.remove(draw_status)
     if cancel_all_on_load in bpy.app.handlers.load_pre:
         bpy.app.handlers.load_pre.remove(cancel_all_on_load)

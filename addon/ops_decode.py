@@ -15,7 +15,7 @@ import bpy
 
 from . import jobs
 from .background import WorkerJob
-from .compat import BLEND_RELATIVE
+from .compat import BLEND_RELATIVE, node_material, openvdb_status
 from .frames import OFFSET_KEY, whole_frames
 from .objects import active_neural_object, native_volume_object, not_editable, play_as_sequence
 from .package import cache_dir
@@ -84,10 +84,16 @@ def decode_job(obj, dims: tuple[int, int, int], filepath: str) -> jobs.Job:
 
 
 def _show(obj, path: str):
-    """The object's decoded Volume object, made on first use, now reading `path`."""
-    stored = bpy.path.relpath(path) if bpy.data.filepath else path
+    """The object's decoded Volume object, made on first use (or when the artist deleted it),
+    now reading `path`."""
+    stored = path
+    if bpy.data.filepath:
+        try:
+            stored = bpy.path.relpath(path)
+        except ValueError:  # another drive on Windows
+            pass
     decoded = obj.neuvol.decoded
-    if decoded is not None and decoded.type == "VOLUME":
+    if decoded is not None and decoded.type == "VOLUME" and decoded.users_collection:
         decoded.data.filepath = stored
     else:
         decoded = native_volume_object(bpy.context, f"{obj.name} decoded", stored, obj, in_unit_box=True)
@@ -99,9 +105,7 @@ def _show(obj, path: str):
 def volume_material(name: str):
     material = bpy.data.materials.get(name)
     if material is None:
-        material = bpy.data.materials.new(name)
-        if bpy.app.version < (5, 0, 0):  # 5.0 materials always have nodes (and deprecate the flag)
-            material.use_nodes = True
+        material = node_material(name)
         nodes = material.node_tree.nodes
         for node in list(nodes):
             nodes.remove(node)
@@ -133,7 +137,8 @@ class NEUVOL_OT_decode_to_volume(bpy.types.Operator):
         obj = active_neural_object(context)
         if obj is None or not has_asset(obj):
             return False
-        why = not_editable(obj) or (f"{obj.name} is being decoded" if jobs.job_of(obj, "Decoding") else None)
+        why = (not_editable(obj) or (f"{obj.name} is being decoded" if jobs.job_of(obj, "Decoding") else None)
+               or (None if openvdb_status()[0] else f"{openvdb_status()[1]}: decoding writes .vdb files"))
         if why:
             cls.poll_message_set(why)
             return False
@@ -149,7 +154,7 @@ class NEUVOL_OT_decode_to_volume(bpy.types.Operator):
         asset = load_object_asset(obj)
         dims = tuple(self.resolution) if all(self.resolution) else (
             tuple(obj.neuvol.decode_resolution) if all(obj.neuvol.decode_resolution) else tuple(asset.dims))
-        job = decode_job(obj, dims, bpy.path.abspath(self.filepath) if self.filepath else "")
+        job = decode_job(obj, dims, os.path.abspath(bpy.path.abspath(self.filepath)) if self.filepath else "")
         if self.wait:
             self.report({"INFO"}, jobs.run_blocking(job))
         else:

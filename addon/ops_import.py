@@ -48,8 +48,10 @@ def _record_sequence(obj, pattern: str, box) -> None:
     """The source of a sequence: pattern, frames and what they weigh together (all frames)."""
     from ..core.sequence_io import format_frames
 
+    from ..core.sequence_io import parse_pattern
+
     s = obj.neuvol
-    set_path(obj, "source_path", pattern)
+    set_path(obj, "source_path", parse_pattern(pattern).text())  # smoke_%04d.vdb -> smoke_####.vdb
     s.source_frames = format_frames(box.frames)
     s.source_frame_count = len(box.frames)
     s.source_grid = box.grid_name if pattern.lower().endswith(".vdb") else ""
@@ -366,7 +368,11 @@ class NEUVOL_OT_from_volume_object(bpy.types.Operator):
         loop = volume.sequence_mode if volume.sequence_mode in {"REPEAT", "PING_PONG"} else ""
 
         def place(box) -> str:
-            original = next(o for o in bpy.data.objects if o.session_uid == uid)
+            from ..core.errors import NeuvolError
+
+            original = next((o for o in bpy.data.objects if o.session_uid == uid), None)
+            if original is None:
+                raise NeuvolError(f"{pattern.text()}: its Volume object was deleted while the frames were read")
             obj = create_neural_object(bpy.context, original.name + " neural",
                                        np.array(original.matrix_world) @ box.normalised_to_world())
             _record_sequence(obj, pattern.text(), box)
@@ -408,7 +414,7 @@ class NEUVOL_OT_from_fluid_domain(bpy.types.Operator):
                "uses an adaptive domain (its cached grid moves from frame to frame)" if d.use_adaptive_domain else "")
         if why:
             raise NeuvolError(f"{domain.name}: the fluid domain {why}")
-        folder = bpy.path.abspath(d.cache_directory)
+        folder = bpy.path.abspath(d.cache_directory, library=domain.library)
         pattern = fluid_cache_pattern(folder)
         if pattern is None:
             raise NeuvolError(f"{folder}: no baked fluid_data_####.vdb files in its data folder (bake the domain first)")
@@ -421,7 +427,11 @@ class NEUVOL_OT_from_fluid_domain(bpy.types.Operator):
         uid, offset = domain.session_uid, float(-d.cache_frame_offset)  # the domain shows cache frame f - offset at f
 
         def place(box) -> str:
-            domain = next(o for o in bpy.data.objects if o.session_uid == uid)
+            from ..core.errors import NeuvolError
+
+            domain = next((o for o in bpy.data.objects if o.session_uid == uid), None)
+            if domain is None:
+                raise NeuvolError(f"{pattern.text()}: its fluid domain was deleted while the frames were read")
             obj = create_neural_object(bpy.context, domain.name + " neural",
                                        normalised_to_world(box.dims, fluid_index_to_world(box.index_to_world, cells)))
             _record_sequence(obj, pattern.text(), box)

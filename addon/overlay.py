@@ -126,6 +126,7 @@ def make_render_job(obj, region, region_3d):
 
 
 _shader: list = []
+_shader_failed: list[str] = []
 
 
 def preview_shader():
@@ -193,30 +194,44 @@ def draw_preview(rgba: np.ndarray, depth: np.ndarray, projection, textures=()) -
     return textures
 
 
+_stopped: dict[int, tuple] = {}  # object session_uid -> the asset version whose preview failed
+
+
 def draw_callback() -> None:
+    """Draws must never raise (and may not write to data-blocks): a failing object's preview is
+    stopped until its asset changes, a failing shader stops every preview, each said once."""
+    from .renderers import notice_once
+
     context = bpy.context
     region, region_3d = context.region, context.region_data
-    if region is None or region_3d is None:
+    if region is None or region_3d is None or _shader_failed:
         return
     for obj in context.visible_objects:
         s = getattr(obj, "neuvol", None)
         if s is None or not s.is_neural or not s.show_overlay or not has_asset(obj):
+            continue
+        if _stopped.get(obj.session_uid) == asset_version(obj):
             continue
         preview = _previews.setdefault((region.as_pointer(), obj.session_uid), Preview())
         preview.drawn_at = time.monotonic()
         try:
             preview.request(view_key(region, region_3d, obj),
                             lambda scale: make_render_job(obj, region, region_3d)(scale))
-        except Exception as err:  # a broken asset must not break viewport drawing
-            s.show_overlay = False
-            print(f"neuvol: viewport preview of {obj.name} stopped: {err}")
+        except Exception as err:  # noqa: BLE001 - a broken asset must not break viewport drawing
+            _stopped[obj.session_uid] = asset_version(obj)
+            notice_once(f"viewport preview of {obj.name} stopped: {err}")
             continue
         _follow()
         if preview.rgba is None:
             continue
         if preview.texture_of != preview.serial:
             preview.textures, preview.texture_of = (), preview.serial
-        preview.textures = draw_preview(preview.rgba, preview.depth, region_3d.window_matrix, preview.textures)
+        try:
+            preview.textures = draw_preview(preview.rgba, preview.depth, region_3d.window_matrix, preview.textures)
+        except Exception as err:  # noqa: BLE001 - e.g. a GPU backend that rejects the shader
+            _shader_failed.append(str(err))
+            notice_once(f"viewport previews are off: the preview shader failed on this GPU ({err})")
+            return
 
 
 def _follow() -> None:

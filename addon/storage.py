@@ -9,8 +9,9 @@ know ours, so this module does the same for them:
   when nothing is found there, the absolute path last recorded (`neuvol_paths`, an ID property
   that travels with the object: it finds the files of an object appended in 4.2, whose
   Blender has no append handler);
-- Save As (`save_pre`/`save_post`): relative paths are rewritten for the new folder, and back
-  after Save Copy, which keeps the open file where it was;
+- Save As (`save_pre`/`save_post`): relative paths are rewritten for the new folder (a first
+  save makes them relative); after Save Copy, which keeps the open file where it was, or a
+  failed save (`save_post_fail`) they are put back exactly;
 - Append (`blend_import_post`, Blender 4.5+): an appended object's relative paths are rewritten
   from its source .blend's folder to this one's;
 - File › External Data: *Find Missing Neural Volume Files* and *Report Missing Neural Volume
@@ -50,7 +51,24 @@ def _is_pattern(text: str) -> bool:
 
 
 def _exists(path: Path, text: str) -> bool:
-    return path.parent.is_dir() if _is_pattern(text) else path.exists()
+    if not _is_pattern(text):
+        return path.exists()
+    from ..core.errors import NeuvolError
+    from ..core.sequence_io import parse_pattern
+
+    try:
+        return bool(parse_pattern(path).matches())
+    except NeuvolError:
+        return False
+
+
+def _library(obj):
+    """The library `//` paths of `obj` are relative to: its own when linked, its reference's when
+    it is a library override, else None (this .blend)."""
+    if obj.library is not None:
+        return obj.library
+    override = obj.override_library
+    return override.reference.library if override is not None and override.reference is not None else None
 
 
 def resolve(obj, prop: str) -> Path | None:
@@ -58,7 +76,7 @@ def resolve(obj, prop: str) -> Path | None:
     text = getattr(obj.neuvol, prop)
     if not text:
         return None
-    path = Path(os.path.normpath(bpy.path.abspath(text, library=obj.library)))
+    path = Path(os.path.normpath(bpy.path.abspath(text, library=_library(obj))))
     if not _exists(path, text):
         recorded = (obj.get(PATHS_KEY) or {}).get(prop)
         if recorded and _exists(Path(recorded), recorded):
@@ -207,30 +225,64 @@ def move_assets_next_to_blend(filepath: str) -> None:
         obj[PATHS_KEY] = recorded
 
 
-_saving_from: list[str] = []
+_before_save: dict = {}  # (object session_uid, property) -> text, while a save is under way
+
+
+def _snapshot() -> dict:
+    return {(obj.session_uid, prop): (getattr(obj.neuvol, prop), dict(obj.get(PATHS_KEY) or {}))
+            for obj in _local_neural_objects() for prop in PATH_PROPS}
+
+
+def _restore(snapshot: dict) -> None:
+    for obj in _local_neural_objects():
+        for prop in PATH_PROPS:
+            if (obj.session_uid, prop) in snapshot:
+                text, recorded = snapshot[obj.session_uid, prop]
+                setattr(obj.neuvol, prop, text)
+                obj[PATHS_KEY] = recorded
 
 
 @bpy.app.handlers.persistent
 def on_save_pre(filepath, *_args) -> None:
-    """Save As / Save Copy: relative paths are written for the new file's folder."""
+    """Save As / Save Copy: relative paths are written for the new file's folder (made relative
+    on a first save, as Blender does with its own), assets trained before it move next to it."""
     if not filepath:
         return
+    _before_save.clear()
+    _before_save.update(_snapshot())
     old = bpy.data.filepath
-    _saving_from[:] = [old]
+    new_dir = os.path.dirname(os.path.abspath(filepath))
     move_assets_next_to_blend(filepath)
-    if old and os.path.dirname(os.path.abspath(old)) != os.path.dirname(os.path.abspath(filepath)):
-        for obj in _local_neural_objects():
-            _rebase(obj, os.path.dirname(os.path.abspath(old)), os.path.dirname(os.path.abspath(filepath)))
+    for obj in _local_neural_objects():
+        if old and os.path.dirname(os.path.abspath(old)) != new_dir:
+            _rebase(obj, os.path.dirname(os.path.abspath(old)), new_dir)
+        elif not old:
+            _make_relative(obj, new_dir)
 
 
 @bpy.app.handlers.persistent
 def on_save_post(filepath, *_args) -> None:
-    """Save Copy leaves the open file where it was: its paths go back to its own folder."""
-    old = _saving_from[0] if _saving_from else ""
-    _saving_from.clear()
-    if old and bpy.data.filepath == old and os.path.abspath(filepath) != os.path.abspath(old):
-        for obj in _local_neural_objects():
-            _rebase(obj, os.path.dirname(os.path.abspath(filepath)), os.path.dirname(os.path.abspath(old)))
+    """Save Copy leaves the open file where it was: its paths are put back exactly."""
+    if os.path.abspath(bpy.data.filepath or ".") != os.path.abspath(filepath) and _before_save:
+        _restore(_before_save)
+    _before_save.clear()
+
+
+@bpy.app.handlers.persistent
+def on_save_post_fail(*_args) -> None:
+    """A save that failed (an unwritable folder, a full disk) changes nothing."""
+    _restore(_before_save)
+    _before_save.clear()
+
+
+def _make_relative(obj, blend_dir: str) -> None:
+    for prop in PATH_PROPS:
+        text = getattr(obj.neuvol, prop)
+        if text and not text.startswith("//") and os.path.isabs(text):
+            try:
+                setattr(obj.neuvol, prop, "//" + os.path.relpath(text, blend_dir).replace(os.sep, "/"))
+            except ValueError:  # another drive on Windows
+                pass
 
 
 @bpy.app.handlers.persistent
@@ -242,9 +294,12 @@ def on_import_post(context, *_args) -> None:
     for item in context.import_items:
         obj, library = item.id, item.source_library
         if (library is None or not isinstance(obj, bpy.types.Object) or obj.library is not None
-                or not getattr(obj, "neuvol", None) or not obj.neuvol.is_neural):
+                or item.append_action == "REUSE_LOCAL" or not getattr(obj, "neuvol", None)
+                or not obj.neuvol.is_neural):
             continue
-        source_dir = os.path.dirname(os.path.abspath(bpy.path.abspath(library.filepath)))
+        # An indirectly used library's path is relative to the library that uses it.
+        source = bpy.path.abspath(library.filepath, library=library.parent)
+        source_dir = os.path.dirname(os.path.abspath(source))
         if source_dir != here:
             _rebase(obj, source_dir, here)
 
@@ -258,7 +313,8 @@ def on_load_post(*_args) -> None:
 
 
 def _handlers():
-    found = [("save_pre", on_save_pre), ("save_post", on_save_post), ("load_post", on_load_post)]
+    found = [("save_pre", on_save_pre), ("save_post", on_save_post), ("save_post_fail", on_save_post_fail),
+             ("load_post", on_load_post)]
     if hasattr(bpy.app.handlers, "blend_import_post"):  # Blender 4.5+
         found.append(("blend_import_post", on_import_post))
     return found

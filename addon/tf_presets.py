@@ -34,8 +34,23 @@ def presets() -> dict[str, Path]:
     return found
 
 
+MAX_STOPS = 32  # a Blender color ramp holds at most 32 elements
+
+
+def _at_most(points: np.ndarray, n: int = MAX_STOPS) -> np.ndarray:
+    """The curve resampled at n positions when it has more control points than a ramp can hold."""
+    from ..core.transfer import TransferFunction
+
+    if len(points) <= n:
+        return points
+    xs = np.linspace(points[0][0], points[-1][0], n)
+    return np.column_stack([xs, TransferFunction(points).evaluate(xs)])
+
+
 def apply_points(texture, points: np.ndarray) -> None:
-    """Set a BLEND texture's color ramp to piecewise-linear control points [x, r, g, b, a]."""
+    """Set a BLEND texture's color ramp to piecewise-linear control points [x, r, g, b, a]
+    (resampled to the ramp's 32 elements when there are more)."""
+    points = _at_most(np.asarray(points, dtype=np.float64))
     texture.use_color_ramp = True
     ramp = texture.color_ramp
     ramp.interpolation = "LINEAR"
@@ -58,7 +73,7 @@ def _ramp_points(texture) -> np.ndarray:
     positions = [e.position for e in ramp.elements]
     if ramp.interpolation == "LINEAR" and len(set(positions)) == len(positions):
         return np.array([[e.position, *e.color] for e in ramp.elements], dtype=np.float64)
-    return tf_points(texture)
+    return tf_points(texture, resolution=MAX_STOPS)
 
 
 class NEUVOL_OT_tf_preset_apply(bpy.types.Operator):
@@ -126,10 +141,16 @@ class NEUVOL_OT_tf_preset_add(bpy.types.Operator):
             return {"CANCELLED"}
         obj = active_neural_object(context)
         points = _ramp_points(obj.neuvol.transfer_function)
+        from ..core.errors import NeuvolError
+
         folder = user_folder(create=True)
-        folder.mkdir(parents=True, exist_ok=True)
         path = folder / f"{name}.json"
-        save_tf(path, TransferFunction(points, opacity_scale=obj.neuvol.density_scale, name=name))
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            save_tf(path, TransferFunction(points, opacity_scale=obj.neuvol.density_scale, name=name))
+        except (NeuvolError, OSError) as err:
+            self.report({"ERROR"}, f"{path}: {err.strerror}" if isinstance(err, OSError) else str(err))
+            return {"CANCELLED"}
         self.report({"INFO"}, f"Saved transfer function preset {name!r} ({path})")
         return {"FINISHED"}
 

@@ -2,8 +2,9 @@
 
 Training needs PyTorch, which Blender's Python usually lacks, and takes minutes; so it runs as
 `neuvol compress ... --progress jsonl` in the Training Python (`training_python.py`: which one,
-what it is handed, what it can do). That process prints one JSON object per line; SIGINT/SIGTERM
-make it stop early, save the best model so far and still print its final "done" line. Nothing
+what it is handed, what it can do). That process prints one JSON object per line; a `stop` line
+on its stdin (or SIGINT/SIGTERM) makes it stop early, save the best model so far and still print
+its final "done" line. Nothing
 here imports bpy: the modal operator and the blocking `execute` both drive a `TrainingJob` by
 calling `poll()`.
 """
@@ -12,7 +13,6 @@ from __future__ import annotations
 import json
 import os
 import queue
-import signal
 import subprocess
 import threading
 import time
@@ -186,12 +186,16 @@ class TrainingJob:
 
     def _launch(self) -> None:
         kwargs = {}
-        if os.name == "nt":
+        if os.name == "nt":  # its own process group: a Ctrl+C in Blender's console is not for it
             kwargs["creationflags"] = subprocess.CREATE_NEW_PROCESS_GROUP
         self.status = "starting"
-        self._process = subprocess.Popen(
-            self.command, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-            text=True, encoding="utf-8", errors="replace", bufsize=1, env=self.env, **kwargs)
+        try:
+            self._process = subprocess.Popen(
+                self.command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                text=True, encoding="utf-8", errors="replace", bufsize=1, env=self.env, **kwargs)
+        except OSError as exc:
+            self.error = f"cannot start {self.command[0]} ({exc.strerror or exc})"
+            return
         for stream, sink in ((self._process.stdout, self._lines.put), (self._process.stderr, self._stderr.append)):
             thread = threading.Thread(target=_pump, args=(stream, sink), daemon=True)
             thread.start()
@@ -227,19 +231,21 @@ class TrainingJob:
         return events
 
     def cancel(self) -> None:
-        """Ask the process to stop early; it saves its best model and still reports "done".
+        """Ask the process to stop early (a `stop` line on its stdin: the JSON-lines protocol's
+        request, the same on every OS); it saves its best model and still reports "done".
         Before the process started, it never starts."""
         with self._lock:
-            if not self.running or self.cancelled:  # asked already: a second signal would be ignored anyway
+            if not self.running or self.cancelled:  # asked already: the process ignores repeats anyway
                 return
             self.cancelled = True
             self.status = "stopping (keeping the best model so far)"
             if self._process is None or self._process.poll() is not None:
                 return
-            if os.name == "nt":
-                self._process.send_signal(signal.CTRL_BREAK_EVENT)
-            else:
-                self._process.send_signal(signal.SIGINT)
+            try:
+                self._process.stdin.write("stop\n")
+                self._process.stdin.flush()
+            except OSError:  # it is exiting already
+                pass
 
     def kill(self) -> None:
         """Stop without waiting for a save (Blender is closing or the add-on is unregistered)."""

@@ -32,6 +32,7 @@ SETUP_HINT = ("Set Preferences › Add-ons › neuvol › Training Python to a P
               "(docs/blender.md, Training Python)")
 
 _reports: dict[tuple, object] = {}
+_retry: set[tuple] = set()  # failed answers: asked again next time
 _checks: dict[str, threading.Thread] = {}
 _lock = threading.Lock()
 
@@ -67,11 +68,14 @@ def check(python: str, handed: dict[str, str], refresh: bool = False):
     """The `core.environment.Report` of `python` (blocking: call it off the UI thread)."""
     key = _key(python)
     with _lock:
-        if not refresh and key in _reports:
+        if not refresh and key in _reports and key not in _retry:
             return _reports[key]
+        _retry.discard(key)
     report = check_python(python, ROOT_DIR, ROOT_PACKAGE, handed)
     with _lock:
         _reports[key] = report
+        if not report.can_train:  # shown until the next check, which asks again (torch may be installed by then)
+            _retry.add(key)
     return report
 
 
@@ -103,3 +107,4 @@ def forget() -> None:
     """Drop every answer (unregister), so a re-enabled extension asks again."""
     with _lock:
         _reports.clear()
+        _retry.clear()

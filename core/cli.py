@@ -13,6 +13,7 @@ import argparse
 import json
 import signal
 import sys
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -105,7 +106,7 @@ def cmd_compress(args) -> int:
     reporter = {"bar": ProgressBar(), "jsonl": JsonLines(), "none": None}[args.progress]
     if args.progress == "bar" and (args.json or not sys.stderr.isatty()):
         reporter = None
-    with stop_requests() as stopping:
+    with stop_requests(stdin=args.progress == "jsonl") as stopping:
         try:
             if sequence:
                 from .compress import compress_sequence
@@ -141,10 +142,12 @@ Blender's Cancel sends a child in its own process group)."""
 
 
 @contextmanager
-def stop_requests():
+def stop_requests(stdin: bool = False):
     """Within the block, STOP_SIGNALS ask training to stop early (the yielded function tells);
     the best model is still evaluated, saved and reported. Requests after the first are ignored
-    until the block ends, so pressing Cancel or Ctrl-C twice can never lose the model."""
+    until the block ends, so pressing Cancel or Ctrl-C twice can never lose the model. With
+    `stdin` (the JSON-lines protocol) a `stop` line on stdin asks too: a program's request that
+    works the same on every OS (Windows has no SIGINT for a child)."""
     requested = []
 
     def on_signal(signum, frame):
@@ -152,6 +155,13 @@ def stop_requests():
             print("neuvol: stopping: saving the best model first", file=sys.stderr)
         requested.append(signum)
 
+    def read_stdin():
+        for line in sys.stdin:
+            if line.strip() == "stop":
+                requested.append("stdin")
+
+    if stdin and not sys.stdin.isatty():
+        threading.Thread(target=read_stdin, daemon=True).start()
     old = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS}
     try:
         yield lambda: bool(requested)
@@ -377,7 +387,8 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--latent-features", type=int, default=16)
     n.add_argument("--activation", choices=ACTIVATIONS, default="snakealt")
     c.add_argument("--progress", choices=("bar", "jsonl", "none"), default="bar",
-                   help="bar on a terminal's stderr, or JSON lines on stdout for programs")
+                   help="bar on a terminal's stderr, or JSON lines on stdout for programs (which may "
+                        "send 'stop' on stdin to stop early and keep the best model)")
     c.add_argument("--json", action="store_true", help="print the summary as JSON")
     t = c.add_argument_group("sequences (INPUT is name_####.vdb, name_%%04d.vdb or a directory of frames)")
     _sequence_args(t)

@@ -144,19 +144,25 @@ def test_damaged_asset_is_a_user_error(fuel_asset, tmp_path, capsys):
     assert not (tmp_path / "x.raw").exists()
 
 
-@pytest.mark.parametrize("signals", [1, 4], ids=["one", "repeated"])
-def test_interrupt_keeps_the_best_model_and_reports_done(tmp_path, shared_data, signals):
-    """What the Blender add-on relies on: JSON lines, then SIGINT stops cleanly with a saved asset;
-    an impatient second (third, ...) Cancel or Ctrl-C while it evaluates and saves changes nothing."""
+@pytest.mark.parametrize("how, times", [("sigint", 1), ("sigint", 4), ("stdin", 4)],
+                         ids=["ctrl-c", "ctrl-c-repeated", "stop-line-repeated"])
+def test_interrupt_keeps_the_best_model_and_reports_done(tmp_path, shared_data, how, times):
+    """What the Blender add-on relies on: JSON lines, then a stop request (Ctrl-C, or a `stop`
+    line on stdin: what Blender's Cancel sends, on every OS) stops cleanly with a saved asset; an
+    impatient second (third, ...) request while it evaluates and saves changes nothing."""
     out = tmp_path / "stopped.nvol"
     proc = subprocess.Popen(
         [sys.executable, "-m", "neuvol.core.cli", "compress", str(shared_data / FUEL), "-o", str(out),
          "--ratio", "5", "--time-limit", "600", "--progress", "jsonl"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     first = json.loads(proc.stdout.readline())
     assert first["event"] == "progress" and first["epoch"] == 1
-    for _ in range(signals):
-        proc.send_signal(signal.SIGINT)
+    for _ in range(times):
+        if how == "sigint":
+            proc.send_signal(signal.SIGINT)
+        else:
+            proc.stdin.write("stop\n")
+            proc.stdin.flush()
         time.sleep(0.05)
     rest, err = proc.communicate(timeout=120)
     records = [json.loads(line) for line in rest.splitlines()]

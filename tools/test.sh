@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The test suite (fast default; add `-m slow` for the long tests). Sets up .venv/ first, and the
 # Mesa EGL libraries the headless Blender GPU-drawing test needs (installed when run as root with
-# apt, as in CI).
+# apt, as in CI). In CI (CI=true) the Blender tests also run in bpy 4.2 and 4.5
+# (tools/release_envs.py); NEUVOL_BLENDERS=4.2,4.5 (or all) does the same locally.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$root/tools/bootstrap.sh"
@@ -12,4 +13,16 @@ if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 \
         || echo "neuvol: could not install Mesa EGL; the GPU drawing test will fail" >&2
 fi
 cd "$root"
-exec "$root/.venv/bin/python" -m pytest "$@"
+status=0
+"$root/.venv/bin/python" -m pytest "$@" || status=$?
+# The Blender tests again in the older Blenders the manifest promises (the main run has bpy 5.0):
+# all of them in CI, or those NEUVOL_BLENDERS names (e.g. 4.2,4.5 or all).
+chosen="${NEUVOL_BLENDERS:-$([ "${CI:-}" = true ] && echo all || echo 5.0)}"
+[ "$chosen" = all ] && chosen="4.2,4.5"
+for series in ${chosen//,/ }; do
+    [ "$series" = 5.0 ] && continue
+    python="$("$root/.venv/bin/python" "$root/tools/release_envs.py" "dev-blender-$series")"
+    echo "neuvol: tests/blender in bpy $series ($python)" >&2
+    "$python" -m pytest -p no:cacheprovider tests/blender "$@" || status=$?
+done
+exit $status

@@ -8,6 +8,7 @@ Blender's user directory is pointed at a temporary folder before bpy is imported
 """
 from __future__ import annotations
 
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -19,8 +20,21 @@ from support.requirements import require_module
 from support.tools import load_tool
 
 
+_exit_status = [0]
+
+
 def pytest_sessionfinish(session, exitstatus):
     shutil.rmtree(USER_DIR, ignore_errors=True)
+    _exit_status[0] = int(exitstatus)
+
+
+def pytest_unconfigure(config):
+    """Leave without C++ global destructors: bpy 4.5.17 can deadlock in one at exit once its GPU
+    worker thread ran (seen here: pthread_cond_destroy in GlobalState::~GlobalState). The
+    summary is printed by now; the exit status is pytest's."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(_exit_status[0])
 
 
 @pytest.fixture(scope="session")

@@ -1,7 +1,7 @@
 """A stand-in for `neuvol.core.cli compress ... --progress jsonl` that speaks the same protocol.
 
 It lets the subprocess, progress and cancel plumbing be tested in milliseconds: one progress line
-per "epoch" (EPOCHS of DELAY seconds each), SIGINT/SIGTERM stop early, and it always ends with
+per "epoch" (EPOCHS of DELAY seconds each), a `stop` line on stdin (or SIGINT/SIGTERM) stops early, and it always ends with
 "done" after writing the output file. An input whose name contains "bad" fails like a user error.
 With --frames (A-B or A,B,...) it reports a sequence: training frames in every progress line (every
 --train-every-th), the frame count and keyframes (every --keyframe-every-th and the last) in "done".
@@ -10,6 +10,7 @@ import argparse
 import json
 import signal
 import sys
+import threading
 import time
 
 stop = False
@@ -18,6 +19,13 @@ stop = False
 def _stop(signum, frame):
     global stop
     stop = True
+
+
+def _stop_on_stdin():
+    global stop
+    for line in sys.stdin:
+        if line.strip() == "stop":
+            stop = True
 
 
 def main():
@@ -41,6 +49,7 @@ def main():
         return 2
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
+    threading.Thread(target=_stop_on_stdin, daemon=True).start()
     print("a stray line that is not JSON", flush=True)
     frames = _frames(args.frames) if args.frames else [0]
     keys = frames[::args.keyframe_every] + ([frames[-1]] if (len(frames) - 1) % args.keyframe_every else [])

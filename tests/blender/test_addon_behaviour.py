@@ -14,7 +14,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from support.blender import FAKE_CLI, MODULE, bpy, data_file
+from support.blender import FAKE_CLI, MODULE, bpy, data_file, require_openvdb
 from support.requirements import require_module
 
 pytestmark = pytest.mark.blender
@@ -139,6 +139,7 @@ def test_undo_and_redo_step_over_a_background_result(blank, tmp_path):
 
 
 def test_a_background_render_and_decode_run_as_jobs(blank, fuel_asset, tmp_path):
+    require_openvdb()
     jobs = addon_module("jobs")
     assert bpy.ops.neuvol.import_volume(filepath=str(fuel_asset)) == {"FINISHED"}
     obj = blank.active_object
@@ -343,3 +344,52 @@ def test_transfer_function_presets(blank, tmp_path, monkeypatch):
     assert "my look" not in presets.presets()
     with pytest.raises(RuntimeError, match="not one of your presets"):
         bpy.ops.neuvol.tf_preset_remove(name="fire")
+
+
+def test_a_failed_or_copy_save_leaves_the_open_files_paths_alone(blank, fuel_asset, tmp_path):
+    storage = addon_module("storage")
+    assert bpy.ops.neuvol.import_volume(filepath=str(fuel_asset)) == {"FINISHED"}
+    obj = blank.active_object
+    unsaved = storage.cache_dir("assets") / "fuel.nvol"
+    shutil.copy(fuel_asset, unsaved)
+    obj.neuvol.asset_path = str(unsaved)  # trained before the first save
+    copy = tmp_path / "copy" / "copy.blend"
+    copy.parent.mkdir()
+    bpy.ops.wm.save_as_mainfile(filepath=str(copy), copy=True)
+    assert obj.neuvol.asset_path == str(unsaved)  # the open, unsaved file keeps its own asset
+    assert (copy.parent / "fuel.nvol").is_file()  # the copy got one next to it
+
+    saved = tmp_path / "a" / "scene.blend"
+    saved.parent.mkdir()
+    bpy.ops.wm.save_as_mainfile(filepath=str(saved))
+    assert obj.neuvol.asset_path == "//fuel.nvol"
+    with pytest.raises(RuntimeError):
+        bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "no" / "such" / "folder" / "x.blend"))
+    assert obj.neuvol.asset_path == "//fuel.nvol" and storage.asset_file(obj) == saved.parent / "fuel.nvol"
+
+
+def test_a_failing_finish_does_not_stop_the_other_jobs(blank, tmp_path):
+    jobs, background = addon_module("jobs"), addon_module("background")
+    broken = jobs.start(jobs.Job("Rendering", "broken", background.WorkerJob(lambda job: 1),
+                                 finish=lambda job, obj: 1 / 0))
+    slow = jobs.start(jobs.Job("Rendering", "slow", background.WorkerJob(lambda job: time.sleep(0.3) or 2),
+                               finish=lambda job, obj: "slow done"))
+    broken.work._thread.join()
+    assert jobs.tick() is not None  # the broken one is reported and gone, the timer goes on
+    assert broken.id not in jobs.JOBS and slow.id in jobs.JOBS
+    finish(slow)
+
+
+def test_a_large_preset_fits_a_ramp_and_a_deleted_decode_comes_back(blank, fuel_asset, tmp_path, monkeypatch):
+    require_openvdb()
+    presets = addon_module("tf_presets")
+    assert bpy.ops.neuvol.import_volume(filepath=str(fuel_asset)) == {"FINISHED"}
+    obj = blank.active_object
+    x = np.linspace(0, 1, 100)
+    presets.apply_points(obj.neuvol.transfer_function, np.column_stack([x, x, x ** 2, 1 - x, x]))
+    ramp = obj.neuvol.transfer_function.color_ramp
+    assert len(ramp.elements) == presets.MAX_STOPS and ramp.elements[-1].position == pytest.approx(1.0)
+    assert bpy.ops.neuvol.decode_to_volume(resolution=(8, 8, 8)) == {"FINISHED"}
+    bpy.data.objects.remove(obj.neuvol.decoded)
+    assert bpy.ops.neuvol.decode_to_volume(resolution=(8, 8, 8)) == {"FINISHED"}
+    assert obj.neuvol.decoded.users_collection  # made again and visible, not the deleted one

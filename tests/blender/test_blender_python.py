@@ -10,7 +10,7 @@ import textwrap
 
 import pytest
 
-from support.blender import ROOT
+from support.blender import ROOT, require_openvdb
 
 pytestmark = pytest.mark.blender
 
@@ -47,7 +47,8 @@ PROBE = textwrap.dedent("""
 """)
 
 
-def test_render_decode_and_vdb_export_need_only_numpy_and_numba(fuel_asset, tmp_path):
+def test_render_decode_and_vdb_export_need_only_numpy_and_numba(addon, fuel_asset, tmp_path):
+    require_openvdb()
     run = subprocess.run([sys.executable, "-c", PROBE, str(fuel_asset), ",".join(NOT_IN_BLENDER),
                           str(tmp_path / "d.vdb")], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr.strip().splitlines()[-1]

@@ -13,13 +13,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from support.blender import FAKE_CLI, MODULE, ROOT, bpy, require_openvdb
 from support.requirements import require, require_module
-
-from support.blender import FAKE_CLI, MODULE, ROOT, bpy
 
 pytestmark = pytest.mark.blender
 
 SMOKE = ROOT.parent / "shared" / "data" / "sequences" / "smoke_plume" / "vdb"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _vdb_frames(addon):
+    require_openvdb()  # these sequences are VDB frames
 
 
 def addon_module(name):

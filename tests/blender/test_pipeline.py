@@ -9,7 +9,7 @@ import pytest
 
 from support.requirements import require_module
 
-from support.blender import MODULE, bpy, core_module, data_file
+from support.blender import MODULE, bpy, core_module, data_file, require_openvdb
 
 pytestmark = pytest.mark.blender
 
@@ -26,6 +26,7 @@ def volume_io(addon):
 
 
 def test_raw_import_is_fitted_at_the_cursor_with_the_original_shown(blank, volume_io):
+    require_openvdb()
     blank.scene.cursor.location = (1.0, 2.0, 3.0)
     path = data_file(FUEL)
     assert bpy.ops.neuvol.import_volume(filepath=str(path), size=2.0) == {"FINISHED"}
@@ -60,6 +61,7 @@ class SimpleProps:
 
 
 def test_compress_decode_and_cycles_render(blank, volume_io, tmp_path):
+    require_openvdb()
     require_module("torch")
     core_module("cli")
     path = data_file(FUEL)
@@ -104,6 +106,7 @@ def test_compress_decode_and_cycles_render(blank, volume_io, tmp_path):
 
 
 def test_vdb_import_and_from_volume_object(blank, volume_io, tmp_path):
+    require_openvdb()
     from neuvol.core.volume import Volume
 
     data = np.full((6, 5, 4), 0.1, dtype=np.float32)  # no zero voxels: VDB keeps the full box

@@ -152,7 +152,7 @@ def emission_backdrop(context, color):
     """A large emitting quad behind the origin: a constant, noise-free Cycles background."""
     mesh = bpy.data.meshes.new("Backdrop")
     mesh.from_pydata([(-50, 4, -50), (50, 4, -50), (50, 4, 50), (-50, 4, 50)], [], [(0, 1, 2, 3)])
-    material = bpy.data.materials.new("Backdrop")
+    material = importlib.import_module(f"{MODULE}.addon.compat").node_material("Backdrop")
     nodes = material.node_tree.nodes
     for node in list(nodes):
         nodes.remove(node)

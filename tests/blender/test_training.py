@@ -135,3 +135,9 @@ def test_check_python_reports_what_the_interpreter_imports(tmp_path):
     broken.chmod(0o755)
     report = check_python(str(broken), root)
     assert report.summary() == f"cannot train: {broken} exited with status 7: this is not python"
+
+
+def test_a_program_that_cannot_start_is_an_error_not_a_hang(tmp_path):
+    job = TrainingJob([str(tmp_path / "no-such-python")], prepare=lambda should_stop: None).start()
+    with pytest.raises(JobError, match="cannot start .*no-such-python"):
+        job.wait(interval=0.01)

@@ -12,6 +12,8 @@ import os
 import tempfile
 from pathlib import Path
 
+import pytest
+
 from .requirements import require, require_module
 
 USER_DIR = tempfile.mkdtemp(prefix="neuvol-blender-user-")
@@ -35,3 +37,13 @@ def data_file(name: str) -> Path:
 def core_module(name: str):
     """The installed extension's own copy of a core submodule."""
     return importlib.import_module(f"{MODULE}.core.{name}")
+
+
+def require_openvdb() -> None:
+    """For tests that read or write .vdb files in Blender. The PyPI bpy 4.2 wheel has no OpenVDB
+    module (Blender 4.2 itself has pyopenvdb): a documented gap of that platform, skipped even in
+    CI; anywhere else a missing OpenVDB is a failure in CI."""
+    ok, why = importlib.import_module(f"{MODULE}.addon.compat").openvdb_status()
+    if not ok and bpy.app.version[:2] == (4, 2):
+        pytest.skip("the PyPI bpy 4.2 wheel has no OpenVDB module (docs/blender.md, Blender versions)")
+    require(ok, why)
