@@ -1,5 +1,5 @@
 """Add-on preferences: which Python trains (and what it can do), and where neural volumes are
-rendered (core/backend.py's rule: CUDA when usable, else the CPU)."""
+rendered (core/backends' rule: CUDA when usable, else the CPU)."""
 from __future__ import annotations
 
 import bpy

@@ -1,4 +1,4 @@
-"""One core/backend.AssetRenderer per asset and purpose, kept between frames and redraws, and the
+"""One core/backends.AssetRenderer per asset and purpose, kept between frames and redraws, and the
 point sampler that Decode to Volume uses: both follow the Render Device preference.
 
 Building one uploads the asset to the GPU (or sets up the CPU evaluator), which the viewport
@@ -34,7 +34,7 @@ def _release(renderers: list) -> None:
 def asset_renderer(asset, purpose: str):
     """The renderer for `asset` ("preview" or "render"), rebuilt when the asset or the
     preference changes."""
-    from ..core.backend import AssetRenderer
+    from ..core.backends import AssetRenderer
 
     device = render_device()
     key = (purpose, device, id(asset))
@@ -49,7 +49,7 @@ def asset_renderer(asset, purpose: str):
 def point_sampler(asset):
     """The point sampler (decode) for the Render Device preference; built per decode, since a
     decode is one long call and not repeated per redraw. Close it after use."""
-    from ..core.backend import PointSampler
+    from ..core.backends import PointSampler
 
     return PointSampler(asset, render_device(), notify=notice_once)
 

@@ -19,7 +19,8 @@ import time
 
 import numpy as np
 
-from neuvol.core import cuda_backend as cb
+from neuvol.core.backends import driver
+from neuvol.core.backends.gpu import GpuEvaluator, GpuRenderer
 from neuvol.core.asset import Asset, LatentGrid
 from neuvol.core.bricks import compute_brick_grid
 from neuvol.core.camera import Camera
@@ -77,12 +78,12 @@ def point_sampling(asset: Asset) -> None:
     u = rng.random((1 << 20, 3), dtype=np.float32)
     ref = Evaluator(asset).sample(u)
     for acc in (True, False):
-        gpu = cb.CudaEvaluator(asset, DEVICE, fp32_accum=acc).sample(u)
+        gpu = GpuEvaluator(asset, DEVICE, fp32_accum=acc).sample(u)
         assert np.isfinite(gpu).all()
         check(f"sample max |err| ({'fp32' if acc else 'fp16'} accumulation)", float(np.abs(gpu - ref).max()),
               1e-2 if acc else 2e-2)
     ug = u[:65536]
-    ev = cb.CudaEvaluator(asset, DEVICE)
+    ev = GpuEvaluator(asset, DEVICE)
     v_cpu, g_cpu = Evaluator(asset).sample_with_gradient(ug)
     v_gpu, g_gpu = ev.sample_with_gradient(ug, method="adjoint")
     scale = float(np.abs(g_cpu).max())
@@ -97,7 +98,7 @@ def add_bricks(asset: Asset) -> Asset:
     from neuvol.core.evaluator import voxel_centres
 
     x, y, z = asset.dims
-    values = cb.CudaEvaluator(asset, DEVICE).sample(voxel_centres(asset.dims)).reshape(z, y, x)
+    values = GpuEvaluator(asset, DEVICE).sample(voxel_centres(asset.dims)).reshape(z, y, x)
     asset.bricks = compute_brick_grid(values)
     log(f"  brick grid {asset.bricks.minmax.shape[:3]}, field mean {values.mean():.3f}, "
         f"> 0.5: {(values > 0.5).mean():.1%}")
@@ -117,7 +118,7 @@ def images(asset: Asset) -> None:
     cases = [("dvr", RenderSettings(mode="dvr"), 192), ("dvr shaded fd", RenderSettings(mode="dvr", shading=True), 128),
              ("dvr shaded adjoint", RenderSettings(mode="dvr", shading=True, gradient_method="adjoint"), 128),
              ("iso fd", RenderSettings(mode="iso"), 160), ("iso adjoint", RenderSettings(mode="iso", gradient_method="adjoint"), 160)]
-    rr = cb.CudaRenderer(asset, DEVICE)
+    rr = GpuRenderer(asset, DEVICE)
     for name, settings, size in cases:
         cam, box = camera(asset, size)
         t0 = time.perf_counter()
@@ -186,7 +187,7 @@ def timings() -> None:
         asset = synthetic_asset(NetworkConfig(channels=c, hidden_layers=layers), dims=(64, 64, 64), seed=c + layers)
         row = {"shape": f"{layers}x{c}"}
         for acc in (True, False):
-            ev = cb.CudaEvaluator(asset, DEVICE, fp32_accum=acc)
+            ev = GpuEvaluator(asset, DEVICE, fp32_accum=acc)
             du, dv = DEVICE.to_device(u), DEVICE.alloc(4 * n)
             ev.launch_sample(du, n, dv)
             DEVICE.synchronize()
@@ -220,7 +221,7 @@ def frame_times(asset: Asset) -> None:
                                 ("dvr no skipping", RenderSettings(mode="dvr", empty_space_skipping=False), True),
                                 ("dvr shaded adjoint", RenderSettings(mode="dvr", shading=True, gradient_method="adjoint"), True),
                                 ("iso fd", RenderSettings(mode="iso"), True), ("iso adjoint", RenderSettings(mode="iso", gradient_method="adjoint"), True)):
-        rr = cb.CudaRenderer(asset, DEVICE, fp32_accum=acc)
+        rr = GpuRenderer(asset, DEVICE, fp32_accum=acc)
         launch = rr.prepare(cam, tf, settings, box)
         launch()
         DEVICE.synchronize()
@@ -233,11 +234,11 @@ def frame_times(asset: Asset) -> None:
 def main() -> int:
     global DEVICE, OUT
     OUT = os.environ.get("OUT", "")
-    ok, desc = cb.cuda_status()
+    ok, desc = driver.cuda_status()
     log(f"device: {desc}")
     if not ok:
         return 2
-    DEVICE = cb.CudaDevice()
+    DEVICE = driver.CudaDevice()
     RESULTS["device"] = desc
     t0 = time.perf_counter()
     asset = synthetic_asset(NetworkConfig())
@@ -255,7 +256,7 @@ def main() -> int:
     return 1 if FAILED else 0
 
 
-DEVICE: cb.CudaDevice
+DEVICE: driver.CudaDevice
 OUT = ""
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .backend import DEVICE_HELP, DEVICES
+from .backends import DEVICE_HELP, devices
 from .errors import NeuvolError
 
 DTYPE_CHOICES = ("uint8", "uint16", "int16", "float32", "float64")
@@ -261,7 +261,7 @@ def _decode_outputs(args, asset, out: Path) -> list[tuple[Path, float | None]]:
 
 def _sampler(asset, device: str):
     """The point sampler for --device, telling on stderr when it is not the one asked for."""
-    from .backend import PointSampler
+    from .backends import PointSampler
 
     return PointSampler(asset, device, notify=lambda m: print(f"neuvol: {m}", file=sys.stderr))
 
@@ -412,14 +412,14 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--time", type=float, help="sequence assets: source frame number, fractions in between")
     d.add_argument("--frames", metavar="A-B[:STEP]",
                    help="sequence assets: frames to write to an output pattern like out_####.vdb (default: all)")
-    d.add_argument("--device", choices=DEVICES, default="auto", help=DEVICE_HELP)
+    d.add_argument("--device", choices=devices(), default="auto", help=DEVICE_HELP)
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_decode)
 
     e = sub.add_parser("evaluate", help="PSNR and max error of an asset against the original volume or sequence")
     e.add_argument("asset")
     e.add_argument("reference")
-    e.add_argument("--device", choices=DEVICES, default="auto", help=DEVICE_HELP)
+    e.add_argument("--device", choices=devices(), default="auto", help=DEVICE_HELP)
     e.add_argument("--json", action="store_true")
     e.add_argument("--time", type=float, help="sequence asset against one frame file: its source frame number")
     _sequence_args(e)

@@ -4,8 +4,10 @@ from __future__ import annotations
 import json
 import sys
 
-from .cuda_backend import DEFAULT_ARCHS, CudaUnavailable, cuda_status, nvrtc_version
-from .errors import NeuvolError
+from .backends.driver import cuda_status
+from .backends.kernels import DEFAULT_ARCHS
+from .backends.nvrtc import nvrtc_version
+from .errors import BackendUnavailable, NeuvolError
 
 
 def add_commands(subparsers) -> None:
@@ -26,7 +28,7 @@ def cmd_cuda_check(args) -> int:
         raise NeuvolError("--arch needs at least one architecture, e.g. sm_90")
     try:
         version = nvrtc_version()
-    except CudaUnavailable as e:
+    except BackendUnavailable as e:
         raise NeuvolError(f"cuda-check: {e}") from None
     results = run_check(archs, use_cache=not args.no_cache)
     failed = [r for r in results if not r.ok]

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .backend import DEVICE_HELP, DEVICES
+from .backends import DEVICE_HELP, devices
 from .camera import Camera
 from .errors import NeuvolError
 from .field import GRADIENT_METHODS, GridField
@@ -114,7 +114,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("-o", "--output", required=True, help="image to write (.exr with depth, or .png)")
     p.add_argument("--camera", default="orbit", help="'orbit' or a JSON file with view/projection matrices")
     p.add_argument("--yaw", type=float, default=30.0, help="orbit azimuth in degrees")
-    p.add_argument("--device", choices=DEVICES, default="auto", help=DEVICE_HELP)
+    p.add_argument("--device", choices=devices(), default="auto", help=DEVICE_HELP)
     _add_render_options(p)
     p.set_defaults(func=cmd_render)
 
@@ -127,18 +127,19 @@ def add_commands(subparsers) -> None:
 
 
 def renderer_for(field, device: str):
-    """The render function for a loaded INPUT: core/backend.AssetRenderer for an asset (the fused
-    CUDA marcher, or the CPU with a one-line notice why), the CPU renderer for a plain volume."""
+    """(render function, backend name) for a loaded INPUT: core/backends.AssetRenderer for an
+    asset (a GPU backend's fused marcher, or the CPU with a one-line notice why), the CPU
+    renderer for a plain volume."""
     from .evaluator import AssetField
 
     if not isinstance(field, AssetField):
-        return render
-    from .backend import AssetRenderer
+        return render, "cpu"
+    from .backends import AssetRenderer
 
     r = AssetRenderer(field.asset, device, notify=lambda m: print(f"neuvol: {m}", file=sys.stderr))
     if r.gpu is None:
-        return render
-    return lambda field, camera, tf, settings, box: r.render(camera, tf, settings, box, field.time)
+        return render, "cpu"
+    return (lambda field, camera, tf, settings, box: r.render(camera, tf, settings, box, field.time)), r.backend
 
 
 def _check_size(args) -> None:
@@ -157,9 +158,10 @@ def cmd_render(args) -> int:
         camera = orbit_camera(args, box, args.yaw)
     else:
         camera = camera_from_file(args.camera, args.width, args.height)
-    result = renderer_for(field, args.device)(field, camera, tf, settings_from(args), box)
+    draw, backend = renderer_for(field, args.device)
+    result = draw(field, camera, tf, settings_from(args), box)
     save_image(out, result.rgba, result.depth)
-    report = {"output": str(out), "width": camera.width, "height": camera.height,
+    report = {"output": str(out), "backend": backend, "width": camera.width, "height": camera.height,
               "seconds": round(result.seconds, 4), "samples": result.samples,
               "samples_per_second": result.samples / result.seconds if result.seconds > 0 else 0.0,
               "coverage": float((result.rgba[..., 3] > 0).mean())}

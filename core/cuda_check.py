@@ -8,7 +8,9 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
-from .cuda_backend import SMEM_BUDGET, CompiledKernel, CudaCompileError, KernelVariant, check_variants, compile_variant
+from .backends.kernels import SMEM_BUDGET, KernelVariant, check_variants
+from .backends.nvrtc import CompiledKernel, compile_variant
+from .errors import KernelCompileError
 
 
 @dataclass
@@ -46,7 +48,7 @@ class CheckResult:
 def _one(v: KernelVariant, arch: str, use_cache: bool) -> CheckResult:
     try:
         return CheckResult(v, arch, compile_variant(v, arch, use_cache))
-    except CudaCompileError as e:
+    except KernelCompileError as e:
         return CheckResult(v, arch, None, f"{e}\n{e.log}")
     except RuntimeError as e:  # a layout/struct mirror disagreeing with the kernel
         return CheckResult(v, arch, None, str(e))

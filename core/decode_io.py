@@ -41,7 +41,7 @@ def write_decoded(asset: Asset, outputs: list[tuple[Path, float | None]], dims: 
     normalised: values 0..1 over the source's range (what a Blender Principled Volume reads)
     instead of source units. index_to_world: the files' transform; default the asset's box at
     `dims`. Integer dtypes are rounded and clipped. sampler: what evaluates the network
-    (core/backend.PointSampler for --device; default the CPU evaluator), built once for all
+    (core/backends.PointSampler for --device; default the CPU evaluator), built once for all
     frames. progress(done, total) runs after each frame.
     """
     dims = tuple(int(d) for d in (dims or asset.dims))

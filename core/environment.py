@@ -90,7 +90,7 @@ def report(package: str = __package__.rpartition(".")[0] or "neuvol") -> Report:
     if r.numpy:
         volume_io = importlib.import_module(f"{package}.core.volume_io")
         r.openvdb = attempt("openvdb", volume_io.import_openvdb) is not None
-        ok_why = attempt("gpu_render", lambda: importlib.import_module(f"{package}.core.cuda_backend").cuda_status())
+        ok_why = attempt("gpu_render", lambda: importlib.import_module(f"{package}.core.backends.driver").cuda_status())
         if ok_why is not None:
             if ok_why[0]:
                 r.gpu_render = ok_why[1]

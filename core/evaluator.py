@@ -137,7 +137,7 @@ def voxel_centres(dims: tuple[int, int, int], z_slice: slice | None = None) -> n
 def decode_normalised(asset: Asset, dims: tuple[int, int, int] | None = None, time: float | None = None,
                       sampler=None) -> np.ndarray:
     """float32 (Z, Y, X) normalised [0, 1] field at voxel centres of `dims` (default: source dims).
-    `sampler` (anything with `sample(u, time)`, e.g. core/backend.PointSampler) replaces the CPU
+    `sampler` (anything with `sample(u, time)`, e.g. core/backends.PointSampler) replaces the CPU
     evaluator; pass one when decoding many frames so it is built once."""
     dims = tuple(int(d) for d in (dims or asset.dims))
     if len(dims) != 3 or min(dims) < 1 or np.prod(dims, dtype=np.int64) > 2**31:

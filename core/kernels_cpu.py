@@ -74,15 +74,16 @@ def encode(u, tn, m, res, tab, tscale, toff, h):
         for ax in range(3):
             p = u[s, ax]
             hs[ax] = p
-            a = np.float32(TWO_PI) * p
-            sn = _sin(a)
-            cs = _sin(a + np.float32(np.pi / 2))
-            for j in range(octaves):  # sin 2x = 2 sin x cos x, cos 2x = 1 - 2 sin^2 x
+            for j in range(octaves):
                 k = 3 * j + ax
                 if k < m:
-                    hs[4 + k] = sn
-                    hs[4 + m + k] = cs
-                sn, cs = np.float32(2.0) * sn * cs, np.float32(1.0) - np.float32(2.0) * sn * sn
+                    # sin(2π 2^j p) = sinpi(r), r = 2^(j+1) p mod 2: exact in float32 (docs/model.md),
+                    # so every octave is accurate, as in the trainer and the kernels' sincospif.
+                    r = p * np.float32(2.0 ** (j + 1))
+                    r = r - np.float32(2.0) * np.floor(r * np.float32(0.5))
+                    a = np.float32(np.pi) * r
+                    hs[4 + k] = _sin(a)
+                    hs[4 + m + k] = _sin(a + np.float32(np.pi / 2))
         if nfeat == 0:
             continue
         gx = min(max(u[s, 0] * rx - np.float32(0.5), np.float32(0.0)), rx - np.float32(1.0))

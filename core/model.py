@@ -16,11 +16,12 @@ from .config import NetworkConfig
 
 
 def fourier_matrix(cfg: NetworkConfig) -> torch.Tensor:
-    """(m, 3) NeRF-style frequencies 2π·2^(k div 3) on axis k mod 3."""
+    """(m, 3): 2·2^(k div 3) on axis k mod 3, twice the NeRF-style frequencies (docs/model.md):
+    u times it is exact in float32 (powers of two), and so is its remainder mod 2."""
     m = cfg.fourier_features
     f = torch.zeros(m, 3, dtype=torch.float32)
     for k in range(m):
-        f[k, k % 3] = 2.0 * math.pi * 2.0 ** (k // 3)
+        f[k, k % 3] = 2.0 * 2.0 ** (k // 3)
     return f
 
 
@@ -119,9 +120,11 @@ class FVSRN(nn.Module):
             nn.init.zeros_(layer.bias)
 
     def encode(self, u: torch.Tensor, t: torch.Tensor | None = None) -> torch.Tensor:
-        proj = u @ self.fourier.T
+        # sin(2π f p) as sinpi(2 f p mod 2): the argument is exact at every octave, where
+        # sin(2π f p) in float32 is noise above f ~ 2^12 (the 2x128 network goes to 2^20).
+        angle = math.pi * torch.remainder(u @ self.fourier.T, 2.0)
         tcol = t[:, None] if t is not None else torch.zeros_like(u[:, :1])
-        return torch.cat([u, tcol, torch.sin(proj), torch.cos(proj)], dim=1)
+        return torch.cat([u, tcol, torch.sin(angle), torch.cos(angle)], dim=1)
 
     def latent_at(self, u: torch.Tensor, key: torch.Tensor | None = None, wkey: torch.Tensor | None = None) -> torch.Tensor:
         """Latent vectors (N, F) at u; for sequences, lerp keyframes key and key+1 with weight wkey."""

@@ -15,13 +15,13 @@ from typing import Callable
 
 import numpy as np
 
-from .bricks import dilate
 from .camera import Camera
 from .errors import NeuvolError
 from .field import Field, check_gradient_method
 from .raymarch import MarchSetup, Rays, march_tile
 from .shading import Material
-from .transfer import TransferFunction, max_alpha_over
+from .frame import check_box, empty_bricks, skip_distances
+from .transfer import TransferFunction
 
 MODES = ("dvr", "iso")
 
@@ -73,48 +73,6 @@ class RenderResult:
 
 
 Progress = Callable[[RenderResult, float], "bool | None"]
-
-
-def _check_box(box_to_world: np.ndarray) -> np.ndarray:
-    m = np.asarray(box_to_world, dtype=np.float64)
-    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-        raise NeuvolError("box_to_world must be a finite 4x4 matrix")
-    if not np.allclose(m[3], [0, 0, 0, 1]):
-        raise NeuvolError("box_to_world must be affine (last row 0 0 0 1)")
-    if abs(np.linalg.det(m[:3, :3])) < 1e-300:
-        raise NeuvolError("box_to_world is singular")
-    return m
-
-
-def empty_bricks(field: Field, tf: TransferFunction, settings: RenderSettings, texture: np.ndarray) -> np.ndarray | None:
-    """Bricks that cannot contribute under this TF / iso value (docs/rendering.md §7)."""
-    bricks = getattr(field, "bricks", None)
-    if not settings.empty_space_skipping or bricks is None:
-        return None
-    r = bricks.ranges()
-    if settings.mode == "iso":
-        return r[..., 1] < np.float32(settings.iso_value)
-    return max_alpha_over(texture, r[..., 0], r[..., 1]) <= 0
-
-
-def skip_distances(empty: np.ndarray | None) -> np.ndarray | None:
-    """Chessboard distance (in bricks) from each empty brick to the nearest occupied one, 0 for
-    occupied bricks: the radius of the empty cube a ray may jump across (core/raymarch.py)."""
-    if empty is None:
-        return None
-    if empty.all():
-        return np.full(empty.shape, np.iinfo(np.int32).max // 4, dtype=np.int32)
-    # Grow the occupied set one chessboard step at a time (brick grids are small; numpy only,
-    # so Blender's Python needs no scipy).
-    dist = np.zeros(empty.shape, dtype=np.int32)
-    reached = ~empty
-    k = 0
-    while not reached.all():
-        k += 1
-        grown = dilate(reached, np.logical_or)
-        dist[grown & ~reached] = k
-        reached = grown
-    return dist
 
 
 def _tile_rays(camera: Camera, x0: int, y0: int, w: int, h: int, inv_box: np.ndarray,
@@ -191,10 +149,10 @@ def render(field: Field, camera: Camera, tf: TransferFunction, settings: RenderS
     start = time.perf_counter()
     settings = settings if settings is not None else RenderSettings()
     settings.validate()
-    m = _check_box(box_to_world)
+    m = check_box(box_to_world)
     inv_box = np.linalg.inv(m)
     texture = tf.texture()
-    skip = skip_distances(empty_bricks(field, tf, settings, texture))
+    skip = skip_distances(empty_bricks(getattr(field, "bricks", None), tf, settings, texture))
     counts = np.array(skip.shape[::-1] if skip is not None else (1, 1, 1), dtype=np.intp)
     slope = np.zeros_like(texture)
     slope[:-1] = texture[1:] - texture[:-1]

@@ -10,7 +10,8 @@
 // the adjoint gradient the saved activation derivatives.
 //
 // No CUDA headers are included: half conversions are inline PTX, so NVRTC needs nothing but
-// its own built-ins.
+// its own built-ins. Every inline-PTX helper also has a host body (#else of __CUDA_ARCH__):
+// compiled as host C++ with cuda_emulator/nvemu.hpp, the same kernels run on the emulated device.
 #pragma once
 
 #if !defined(NV_CHANNELS) || !defined(NV_HIDDEN) || !defined(NV_LATENT) || !defined(NV_ACT) || \
@@ -75,52 +76,98 @@ static_assert(BLOB_BYTES % 16 == 0 && OFF_WARPS % 16 == 0 && WARP_BYTES % 16 == 
 
 // ---- half helpers (inline PTX, no cuda_fp16.h) ----
 __device__ __forceinline__ u32 pack_h2(float lo, float hi) {
+#if defined(__CUDA_ARCH__)
   u32 r;
   asm("cvt.rn.f16x2.f32 %0, %1, %2;" : "=r"(r) : "f"(hi), "f"(lo));
   return r;
+#else
+  return (u32)nvemu::f2h(lo) | ((u32)nvemu::f2h(hi) << 16);
+#endif
 }
 __device__ __forceinline__ float2 unpack_h2(u32 r) {
+#if defined(__CUDA_ARCH__)
   u16 l, h;
   asm("mov.b32 {%0, %1}, %2;" : "=h"(l), "=h"(h) : "r"(r));
   float a, b;
   asm("cvt.f32.f16 %0, %1;" : "=f"(a) : "h"(l));
   asm("cvt.f32.f16 %0, %1;" : "=f"(b) : "h"(h));
   return make_float2(a, b);
+#else
+  return make_float2(nvemu::h2f((u16)(r & 0xffffu)), nvemu::h2f((u16)(r >> 16)));
+#endif
 }
 __device__ __forceinline__ float h2f(u16 h) {
+#if defined(__CUDA_ARCH__)
   float a;
   asm("cvt.f32.f16 %0, %1;" : "=f"(a) : "h"(h));
   return a;
+#else
+  return nvemu::h2f(h);
+#endif
 }
 
 // Weight fragments are read with volatile shared loads: otherwise the compiler merges the
-// identical loads of the two m-tile passes and keeps a whole weight matrix in registers.
+// identical loads of the two m-tile passes and keeps a whole weight matrix in registers. The
+// "memory" clobber keeps them after the plain stores that wrote the data (the deltas the
+// adjoint overwrites in place are read back through lds32).
 __device__ __forceinline__ u32 lds32(const u16* p) {
+#if defined(__CUDA_ARCH__)
   u32 r;
-  asm volatile("ld.shared.b32 %0, [%1];" : "=r"(r) : "r"((u32)__cvta_generic_to_shared(p)));
+  asm volatile("ld.shared.b32 %0, [%1];" : "=r"(r) : "r"((u32)__cvta_generic_to_shared(p)) : "memory");
   return r;
+#else
+  nvemu::check_shared_load(p, 4, __LINE__, __FILE__);
+  return *(const u32*)p;
+#endif
 }
 
 // Two halves from two addresses packed as (lo, hi): a B fragment taken down a column.
 __device__ __forceinline__ u32 lds16x2(const u16* lo, const u16* hi) {
+#if defined(__CUDA_ARCH__)
   u16 a, b;
-  asm volatile("ld.shared.u16 %0, [%1];" : "=h"(a) : "r"((u32)__cvta_generic_to_shared(lo)));
-  asm volatile("ld.shared.u16 %0, [%1];" : "=h"(b) : "r"((u32)__cvta_generic_to_shared(hi)));
+  asm volatile("ld.shared.u16 %0, [%1];" : "=h"(a) : "r"((u32)__cvta_generic_to_shared(lo)) : "memory");
+  asm volatile("ld.shared.u16 %0, [%1];" : "=h"(b) : "r"((u32)__cvta_generic_to_shared(hi)) : "memory");
   u32 r;
   asm("mov.b32 %0, {%1, %2};" : "=r"(r) : "h"(a), "h"(b));
   return r;
+#else
+  nvemu::check_shared_load(lo, 2, __LINE__, __FILE__);
+  nvemu::check_shared_load(hi, 2, __LINE__, __FILE__);
+  return (u32)*lo | ((u32)*hi << 16);
+#endif
 }
 
 // D(16x8) += A(16x16) B(16x8), f16 inputs.
 __device__ __forceinline__ void mma_f32(float (&d)[4], const u32 (&a)[4], const u32 (&b)[2]) {
+#if defined(__CUDA_ARCH__)
   asm("mma.sync.aligned.m16n8k16.row.col.f32.f16.f16.f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, {%8,%9}, {%0,%1,%2,%3};"
       : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
       : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b[0]), "r"(b[1]));
+#else
+  nvemu::mma_f32(d, a, b, __LINE__, __FILE__);
+#endif
 }
 __device__ __forceinline__ void mma_f16(u32 (&d)[2], const u32 (&a)[4], const u32 (&b)[2]) {
+#if defined(__CUDA_ARCH__)
   asm("mma.sync.aligned.m16n8k16.row.col.f16.f16.f16.f16 {%0,%1}, {%2,%3,%4,%5}, {%6,%7}, {%0,%1};"
       : "+r"(d[0]), "+r"(d[1])
       : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b[0]), "r"(b[1]));
+#else
+  nvemu::mma_f16(d, a, b, __LINE__, __FILE__);
+#endif
+}
+
+// Empty asm barriers: the value must be in a register here (the scheduler may not move its
+// computation across). Nothing to do on the host.
+__device__ __forceinline__ void pin(float& x, float& y) {
+#if defined(__CUDA_ARCH__)
+  asm volatile("" : "+f"(x), "+f"(y));
+#endif
+}
+__device__ __forceinline__ void pin(float& x, float& y, float& z) {
+#if defined(__CUDA_ARCH__)
+  asm volatile("" : "+f"(x), "+f"(y), "+f"(z));
+#endif
 }
 
 // ---- activations (pre-activations are O(1), where __sinf is accurate to ~1e-6) ----
@@ -425,7 +472,7 @@ __device__ __forceinline__ float network_adjoint(const Warp& w, float3 u, const 
   float p[3] = {u.x, u.y, u.z};
   // Pin the position here: otherwise the scheduler hoists the feature derivatives (which need
   // only u) into the network evaluation, where their registers make the wide networks spill.
-  asm volatile("" : "+f"(p[0]), "+f"(p[1]), "+f"(p[2]));
+  pin(p[0], p[1], p[2]);
   u = make_float3(p[0], p[1], p[2]);
   // Frequency octaves rolled (three axes each) to bound the registers in flight.
 #pragma unroll 1

@@ -249,7 +249,7 @@ extern "C" __global__ void NV_BOUNDS fvsrn_render(const RenderParams p) {
         }
         // Only v and t cross the gradient's network evaluation: the colour and the position are
         // recomputed from them below, which keeps the widest adjoint networks from spilling.
-        asm volatile("" : "+f"(v), "+f"(t));
+        nv::pin(v, t);
       }
       if (active) {
         float4 c = tf_lookup(p, v);

@@ -5,7 +5,7 @@ and rendered at a time between two source frames.
 
 read a VDB sequence -> compress it into one asset (training needs torch) -> save it -> per-frame
 PSNR -> decode frame 23.5 (between two source frames) to a VDB -> point-sample it -> render it
-to a PNG. Decoding and rendering use the GPU kernels when one is usable (core/backend.py), else
+to a PNG. Decoding and rendering use the GPU kernels when one is usable (core/backends), else
 the CPU, and need numpy + numba only.
 """
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from neuvol.core import CompressSettings, NeuvolError, compress_sequence, load_asset, read_sequence, save_asset
-from neuvol.core.backend import AssetRenderer, PointSampler
+from neuvol.core.backends import AssetRenderer, PointSampler
 from neuvol.core.camera import Camera
 from neuvol.core.cli_render import box_centre_and_radius
 from neuvol.core.decode_io import write_decoded

@@ -12,7 +12,7 @@ from support.requirements import require_module  # noqa: E402
 
 require_module("cuda.bindings.nvrtc", "NVRTC compiles the CUDA kernels")
 
-from neuvol.core import cuda_backend as cb  # noqa: E402
+from neuvol.core.backends import abi, driver, kernels as cb, nvrtc  # noqa: E402
 from neuvol.core.cli_cuda import add_commands  # noqa: E402
 from neuvol.core.config import NetworkConfig  # noqa: E402
 from neuvol.core.cuda_check import run_check  # noqa: E402
@@ -66,11 +66,11 @@ def test_every_product_variant_compiles_clean():
 def test_cache_returns_the_same_image(tmp_path, monkeypatch):
     monkeypatch.setenv("NEUVOL_CACHE_DIR", str(tmp_path))
     v = cb.KernelVariant("sample", 32, 3, 16)
-    first = cb.compile_variant(v, "sm_90")
-    second = cb.compile_variant(v, "sm_90")
+    first = nvrtc.compile_variant(v, "sm_90")
+    second = nvrtc.compile_variant(v, "sm_90")
     assert not first.cached and second.cached
     assert second.cubin == first.cubin and second.registers == first.registers
-    assert cb.compile_variant(v, "sm_80").cubin != first.cubin  # the arch is part of the key
+    assert nvrtc.compile_variant(v, "sm_80").cubin != first.cubin  # the arch is part of the key
 
 
 def test_runtime_variant_is_one_of_the_checked_ones():
@@ -100,12 +100,12 @@ def test_weight_blob_layout():
 def test_params_struct_sizes_match_kernels():
     # compile_variant checks both mirrors against the PTX and raises on a mismatch
     for v in (cb.KernelVariant("sample", 32, 3, 16, gradient="fd"), cb.KernelVariant("render", 48, 6, 32)):
-        k = cb.compile_variant(v, "sm_90")
-        assert cb._ptx_constant(k.ptx, "nv_params_size")[0] == __import__("ctypes").sizeof(cb.params_struct(v))
+        k = nvrtc.compile_variant(v, "sm_90")
+        assert nvrtc._ptx_constant(k.ptx, "nv_params_size")[0] == __import__("ctypes").sizeof(abi.params_struct(v))
 
 
 def test_cuda_status_gives_a_one_line_reason():
-    ok, reason = cb.cuda_status()
+    ok, reason = driver.cuda_status()
     assert reason and "\n" not in reason
 
 

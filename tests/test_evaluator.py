@@ -111,3 +111,20 @@ def test_time_interpolation_between_keyframes():
     key = torch.zeros(200, dtype=torch.long) + 1
     mid = model(torch.from_numpy(u), key=key, wkey=torch.full((200,), 0.25)).detach().numpy()
     np.testing.assert_allclose(ev.sample_raw(u, 15.0), mid, atol=2e-4)
+
+
+def test_fourier_features_are_exact_at_every_octave():
+    """The 2x128 network's features reach 2^20 cycles per box: the CPU evaluator and the trainer
+    must both give sin(2π 2^j p) accurately there (the kernels use sincospif), not noise."""
+    cfg = NetworkConfig(channels=128, hidden_layers=2, latent_features=0)
+    m = cfg.fourier_features
+    u = positions(500)
+    ev = Evaluator(torch_twin(cfg)[1])
+    h = ev._encode(u, np.float32(0.0), ev._table(0, 0, 0.0))
+    axes, octave = np.arange(m) % 3, np.arange(m) // 3
+    angle = 2 * np.pi * (2.0 ** octave)[None, :] * u.astype(np.float64)[:, axes]
+    want = np.concatenate([np.sin(angle), np.cos(angle)], axis=1)
+    assert np.abs(h[:, 4:4 + 2 * m] - want).max() < 2e-6
+    model = FVSRN(cfg)
+    trained = model.encode(torch.from_numpy(u))[:, 4:4 + 2 * m].numpy()
+    assert np.abs(trained - want).max() < 2e-6

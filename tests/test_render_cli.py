@@ -92,16 +92,40 @@ def test_render_volume_and_compare_with_itself(tmp_path, capsys):
 
 def test_device_choice_falls_back_to_the_cpu_with_a_reason(tmp_path, capsys, monkeypatch):
     """Without a usable GPU: auto renders on the CPU and says why; --device cuda is a user error."""
-    import neuvol.core.cuda_backend as cb
+    import neuvol.core.backends.driver as driver
 
-    monkeypatch.setattr(cb, "cuda_status", lambda: (False, "no NVIDIA driver: libcuda.so not found"))
+    monkeypatch.setattr(driver, "cuda_status", lambda: (False, "no NVIDIA driver: libcuda.so not found"))
     asset = random_asset(tmp_path / "a.nvol")
     out = tmp_path / "a.png"
     assert run(["render", str(asset), "-o", str(out), "--width", "8", "--height", "8"]) == 0
     assert "rendering on the CPU (no NVIDIA driver: libcuda.so not found)" in capsys.readouterr().err
     assert out.exists()
-    with pytest.raises(NeuvolError, match="CUDA device requested but not usable: no NVIDIA driver"):
+    with pytest.raises(NeuvolError, match="cuda requested but not usable: no NVIDIA driver"):
         run(["render", str(asset), "-o", str(tmp_path / "b.png"), "--device", "cuda"])
     assert run(["render", str(asset), "-o", str(tmp_path / "c.png"), "--device", "cpu", "--width", "8",
                 "--height", "8"]) == 0
     assert "rendering on the CPU" not in capsys.readouterr().err
+
+
+def test_the_emulated_device_is_a_device_of_the_cli(tmp_path, capsys):
+    """`--device cuda-emulator` runs the CUDA kernels on the CPU: the same picture as the CPU path."""
+    from neuvol.core import cli
+    from neuvol.core.backends import emulator
+    from support.requirements import require
+
+    require(emulator.emulator_status()[0], emulator.emulator_status()[1])
+    asset = random_asset(tmp_path / "a.nvol")
+    gpu, cpu = tmp_path / "gpu.exr", tmp_path / "cpu.exr"
+    common = ["--width", "24", "--height", "16", "--tf", "fire", "--json"]
+    assert run(["render", str(asset), "-o", str(gpu), "--device", "cuda-emulator", *common]) == 0
+    assert json.loads(capsys.readouterr().out)["backend"] == "cuda-emulator"
+    assert run(["render", str(asset), "-o", str(cpu), "--device", "cpu", *common]) == 0
+    from neuvol.core.image_metrics import psnr
+
+    assert psnr(load_exr(cpu)[0], load_exr(gpu)[0]) >= 40
+    assert cli.main(["decode", str(asset), "-o", str(tmp_path / "d.npy"), "--device", "cuda-emulator"]) == 0
+    assert cli.main(["decode", str(asset), "-o", str(tmp_path / "c.npy"), "--device", "cpu"]) == 0
+    from neuvol.core.volume_io import read_volume
+
+    d, c = read_volume(tmp_path / "d.npy").data, read_volume(tmp_path / "c.npy").data
+    assert np.abs(d - c).max() <= 1e-2  # a random latent grid, rougher than a trained one (8-bit texture weights)

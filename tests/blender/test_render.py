@@ -204,8 +204,8 @@ def test_neural_render_is_composited_over_the_render_result(blank, fuel_asset, t
 def test_render_device_preference_picks_the_backend(blank, fuel_asset, monkeypatch):
     """Auto without a GPU renders on the CPU; CUDA without one is a reported error, not a crash;
     the renderer (and so the uploaded asset) is reused between renders."""
-    cb = importlib.import_module(f"{MODULE}.core.cuda_backend")
-    monkeypatch.setattr(cb, "cuda_status", lambda: (False, "no NVIDIA driver: libcuda.so not found"))
+    driver = importlib.import_module(f"{MODULE}.core.backends.driver")
+    monkeypatch.setattr(driver, "cuda_status", lambda: (False, "no NVIDIA driver: libcuda.so not found"))
     renderers = addon_module("renderers")
     renderers.clear()
     obj = import_asset(fuel_asset)
@@ -218,7 +218,7 @@ def test_render_device_preference_picks_the_backend(blank, fuel_asset, monkeypat
     assert r.backend == "cpu" and renderers.asset_renderer(asset, "render") is r
     prefs.render_device = "cuda"
     try:
-        with pytest.raises(RuntimeError, match="CUDA device requested but not usable: no NVIDIA driver"):
+        with pytest.raises(RuntimeError, match="cuda requested but not usable: no NVIDIA driver"):
             bpy.ops.neuvol.render()
     finally:
         prefs.render_device = "auto"
