@@ -55,7 +55,9 @@ def trained(shared_data, channels=32, layers=3, activation="snakealt"):
         # A budget the wide networks fit in (these assets test the kernels, not compression).
         budget = 40_000 if channels * layers <= 128 else 160_000
         # A fixed number of epochs, not a time limit: the same asset however busy the machine is.
-        result = compress(volume, CompressSettings(max_bytes=budget, network=net, epochs=8, threads=2, seed=1))
+        # Deep networks start slower: at 8 epochs the 6-layer one still renders almost empty.
+        epochs = 8 if layers <= 4 else 16
+        result = compress(volume, CompressSettings(max_bytes=budget, network=net, epochs=epochs, threads=2, seed=1))
         _ASSETS[key] = result.asset
     return _ASSETS[key]
 
@@ -92,7 +94,12 @@ def compare_render(device, asset, time=None, fp32_accum=True, size=(40, 28), **s
     assert np.array_equal(np.isinf(ref.depth), np.isinf(gpu.depth)), "the same pixels reach the depth threshold"
     hit = np.isfinite(ref.depth)
     step = RenderSettings(**settings).step * float(np.linalg.norm(box[:3, :3], axis=0).max()) / min(asset.dims)
-    assert np.abs(gpu.depth[hit] - ref.depth[hit]).max() <= 1.01 * max(step, 1e-3) * (1 if settings.get("mode") != "iso" else 0.2)
+    miss = np.abs(gpu.depth[hit] - ref.depth[hit])
+    # A sample whose value sits within rounding of the threshold (DVR opacity, iso value) is taken
+    # one step earlier or later; elsewhere iso's bisection agrees far below a step.
+    assert miss.max() <= 1.01 * step
+    if settings.get("mode") == "iso":
+        assert np.median(miss) <= 0.05 * step
     return quality
 
 
