@@ -19,7 +19,7 @@ def _modules():
 def register() -> None:
     import bpy
 
-    from . import compat, frames, jobs, ops_files, ops_import, overlay, properties, storage, training_input
+    from . import compat, frames, gpu_render, jobs, ops_files, ops_import, overlay, properties, storage, training_input
     from .package import user_dir
 
     compat.expose_bundled_modules()  # OpenVDB for .vdb reading and writing (Blender 4.5+)
@@ -32,6 +32,7 @@ def register() -> None:
     storage.register_handlers()
     frames.register_handlers()
     jobs.register()
+    gpu_render.register_backend()
     overlay.register_overlay()
     bpy.types.TOPBAR_MT_file_import.append(ops_import.menu_import)
     bpy.types.TOPBAR_MT_file_external_data.append(ops_files.menu_external_data)
@@ -40,12 +41,14 @@ def register() -> None:
 def unregister() -> None:
     import bpy
 
-    from . import frames, jobs, ops_files, ops_import, overlay, properties, storage, training_python
+    from . import frames, gpu_render, jobs, ops_files, ops_import, overlay, properties, renderers, storage, training_python
 
     bpy.types.TOPBAR_MT_file_external_data.remove(ops_files.menu_external_data)
     bpy.types.TOPBAR_MT_file_import.remove(ops_import.menu_import)
     jobs.unregister()
     overlay.unregister_overlay()
+    renderers.clear()
+    gpu_render.unregister_backend()
     frames.unregister_handlers()
     storage.unregister_handlers()
     properties.unregister_properties()

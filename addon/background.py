@@ -32,10 +32,14 @@ class WorkerJob:
     result: object = None
     error: str | None = None
     cancelled: bool = False
+    inline: bool = False  # run on the calling (main) thread at start(): work on Blender's GPU context
     _thread: threading.Thread | None = field(default=None, repr=False)
     _done: bool = field(default=False, repr=False)
 
     def start(self) -> "WorkerJob":
+        if self.inline:
+            self._run()
+            return self
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
         return self

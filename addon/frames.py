@@ -18,9 +18,10 @@ from .storage import has_asset, load_object_asset
 OFFSET_KEY = "neuvol_frame_offset"
 
 
-def object_time(obj, scene=None) -> float | None:
-    """The source frame an object shows at the scene's current frame; None for a single volume."""
-    asset = load_object_asset(obj)
+def object_time(obj, scene=None, asset=None) -> float | None:
+    """The source frame an object shows at the scene's current frame; None for a single volume.
+    `asset`: what is shown (a training snapshot), when it is not the object's asset."""
+    asset = asset if asset is not None else load_object_asset(obj)
     keys = asset.keyframes
     if len(keys) == 1:
         return None

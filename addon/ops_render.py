@@ -42,7 +42,8 @@ def store_image(rgba: np.ndarray, name: str = IMAGE_NAME):
 
 def render_job(context, obj, path: str) -> jobs.Job:
     """The scene camera's view of `obj`, rendered on a worker thread (Esc or Cancel stops it and
-    nothing is stored); the image, EXR and composite are made when it is done."""
+    nothing is stored), or at once on Blender's GPU module (it draws on the main thread only;
+    the frame takes milliseconds there); the image, EXR and composite are made when it is done."""
     from ..core.image_io import save_exr
     from .frames import object_time
     from .renderers import asset_renderer
@@ -76,7 +77,8 @@ def render_job(context, obj, path: str) -> jobs.Job:
             message += ", composited over the render result"
         return message
 
-    return jobs.Job("Rendering", obj.name, WorkerJob(work), finish=finish, object_uid=obj.session_uid)
+    return jobs.Job("Rendering", obj.name, WorkerJob(work, inline=renderer.main_thread), finish=finish,
+                    object_uid=obj.session_uid)
 
 
 class NEUVOL_OT_render(bpy.types.Operator):

@@ -1,14 +1,21 @@
 """Viewport preview: ray-march the compressed asset from the current 3D view.
 
-A POST_VIEW draw handler shows, per region and neural object, the latest image a background
-thread rendered for the current view, depth-tested against the scene (`glsl/preview.*`: each
-pixel at the depth the renderer reports, so meshes in front hide it). Rendering is progressive:
-when anything it depends on changes (`view_key`: the view, the object's placement and Look
-settings, its colour ramp, the asset's content, the frame), a coarse image (1/8 resolution) is
-rendered first; as long as nothing changes the next pass halves the scale until the full
-resolution is reached. The renderer is the CPU reference (numpy releases the GIL, so Blender
-stays responsive); the thread never touches bpy. The timer that redraws while passes are due
-stops when none is, and previews no longer drawn (hidden objects, closed views) are dropped.
+A POST_VIEW draw handler shows, per region and neural object, an image of the object from the
+current view, depth-tested against the scene (`glsl/preview.*`: each pixel at the depth the
+renderer reports, so meshes in front hide it). Everything it depends on (`view_key`: the view,
+the object's placement and Look settings, its colour ramp, the asset's content, the frame)
+restarts it coarse. Two ways to get the image, by the Render Device preference:
+
+- On Blender's GPU module (the "gpu" backend, glsl/): marched in the draw handler itself into
+  GPU textures and drawn from there, no read-back: at 1/MOVING_SCALE resolution while the view
+  keeps changing, at full resolution once it has rested SETTLE_S.
+- Elsewhere (CPU, CUDA): a background thread renders (numpy releases the GIL, so Blender stays
+  responsive; the thread never touches bpy), progressively: a 1/8 resolution image first, then
+  halving the scale while nothing changes, until the full resolution.
+
+While an object trains, the preview shows the training's latest snapshot (storage.preview_asset),
+so the volume sharpens as the network learns. The timer that redraws while passes are due stops
+when none is, and previews no longer drawn (hidden objects, closed views) are dropped.
 """
 from __future__ import annotations
 
@@ -21,9 +28,11 @@ import bpy
 import numpy as np
 
 from .look import object_box, render_settings, transfer_function, view_camera
-from .storage import asset_version, has_asset, load_object_asset
+from .storage import has_preview, preview_asset, preview_version
 
 SCALES = (8, 4, 2, 1)
+MOVING_SCALE = 2  # the GPU preview's scale while the view changes
+SETTLE_S = 0.25   # then full resolution once the view has rested this long
 FORGET_AFTER_S = 2.0  # a preview not drawn for this long is dropped
 GLSL = Path(__file__).resolve().parent.parent / "glsl"
 
@@ -46,6 +55,9 @@ class Preview:
     thread: threading.Thread | None = None
     cancel: threading.Event = field(default_factory=threading.Event)
     serial: int = 0
+    changed_at: float = 0.0  # GPU path: when the key last changed
+    marched: object = None   # GPU path: the latest frame's textures (gpu_render.Marched)
+    marched_scale: int = 0
 
     def busy(self) -> bool:
         return self.thread is not None and self.thread.is_alive()
@@ -80,7 +92,28 @@ class Preview:
             self.serial += 1
 
     def pending(self) -> bool:
+        if self.marched is not None:
+            return self.marched_scale != 1
         return self.busy() or self.texture_of != self.serial or self.level < len(SCALES)
+
+    def march(self, key: tuple, renderer, region, region_3d, obj, now: float) -> bool:
+        """GPU path: march the view (into textures) when the key changed or it has settled; False
+        when the renderer cannot march (not the GPU module, or it just fell back)."""
+        if key != self.key:
+            self.cancel.set()
+            self.key, self.changed_at, self.marched_scale = key, now, 0
+        scale = 1 if now - self.changed_at >= SETTLE_S else MOVING_SCALE
+        if self.marched is not None and self.marched_scale == scale:
+            return True
+        from .frames import object_time
+
+        marched = renderer.march(view_camera(region, region_3d, scale), transfer_function(obj), render_settings(obj),
+                                 object_box(obj), object_time(obj, asset=renderer.asset))
+        if marched is None:
+            self.marched, self.marched_scale = None, 0
+            return False
+        self.marched, self.marched_scale = marched, scale
+        return True
 
 
 def _ramp_key(obj) -> tuple:
@@ -99,7 +132,7 @@ def view_key(region, region_3d, obj) -> tuple:
     s = obj.neuvol
     return (region.width, region.height, tuple(map(tuple, region_3d.view_matrix)),
             tuple(map(tuple, region_3d.window_matrix)), tuple(map(tuple, obj.matrix_world)), _generation[0],
-            float(obj.get(OFFSET_KEY, 0.0)), _ramp_key(obj), asset_version(obj),
+            float(obj.get(OFFSET_KEY, 0.0)), _ramp_key(obj), preview_version(obj),
             (s.mode, s.density_scale, s.step_size, s.iso_value, s.shading))
 
 
@@ -108,13 +141,13 @@ def make_render_job(obj, region, region_3d):
     from .frames import object_time
     from .renderers import asset_renderer
 
-    asset = load_object_asset(obj)
+    asset = preview_asset(obj)
     tf = transfer_function(obj)
     box = object_box(obj)
     settings = render_settings(obj, threads=1)
     cameras = {s: view_camera(region, region_3d, s) for s in SCALES}
     renderer = asset_renderer(asset, "preview")
-    time = object_time(obj)
+    time = object_time(obj, asset=asset)
 
     def for_scale(scale):
         def job(keep_going):
@@ -200,7 +233,7 @@ _stopped: dict[int, tuple] = {}  # object session_uid -> the asset version whose
 def draw_callback() -> None:
     """Draws must never raise (and may not write to data-blocks): a failing object's preview is
     stopped until its asset changes, a failing shader stops every preview, each said once."""
-    from .renderers import notice_once
+    from .renderers import asset_renderer, notice_once
 
     context = bpy.context
     region, region_3d = context.region, context.region_data
@@ -208,20 +241,32 @@ def draw_callback() -> None:
         return
     for obj in context.visible_objects:
         s = getattr(obj, "neuvol", None)
-        if s is None or not s.is_neural or not s.show_overlay or not has_asset(obj):
+        if s is None or not s.is_neural or not s.show_overlay or not has_preview(obj):
             continue
-        if _stopped.get(obj.session_uid) == asset_version(obj):
+        if _stopped.get(obj.session_uid) == preview_version(obj):
             continue
         preview = _previews.setdefault((region.as_pointer(), obj.session_uid), Preview())
-        preview.drawn_at = time.monotonic()
+        now = preview.drawn_at = time.monotonic()
         try:
-            preview.request(view_key(region, region_3d, obj),
-                            lambda scale: make_render_job(obj, region, region_3d)(scale))
+            key = view_key(region, region_3d, obj)
+            renderer = asset_renderer(preview_asset(obj), "preview")
+            on_gpu = renderer.main_thread and preview.march(key, renderer, region, region_3d, obj, now)
+            if not on_gpu:
+                preview.marched = None
+                preview.request(key, lambda scale: make_render_job(obj, region, region_3d)(scale))
         except Exception as err:  # noqa: BLE001 - a broken asset must not break viewport drawing
-            _stopped[obj.session_uid] = asset_version(obj)
+            _stopped[obj.session_uid] = preview_version(obj)
             notice_once(f"viewport preview of {obj.name} stopped: {err}")
             continue
         _follow()
+        if on_gpu:
+            try:
+                draw_preview(None, None, region_3d.window_matrix, (preview.marched.rgba, preview.marched.window_depth))
+            except Exception as err:  # noqa: BLE001 - as below
+                _shader_failed.append(str(err))
+                notice_once(f"viewport previews are off: the preview shader failed on this GPU ({err})")
+                return
+            continue
         if preview.rgba is None:
             continue
         if preview.texture_of != preview.serial:

@@ -1,5 +1,6 @@
 """Add-on preferences: which Python trains (and what it can do), and where neural volumes are
-rendered (core/backends' rule: CUDA when usable, else the CPU)."""
+rendered (core/backends' rule for auto: CUDA when usable, else Blender's GPU module when it is a
+hardware GPU, else the CPU)."""
 from __future__ import annotations
 
 import bpy
@@ -20,9 +21,12 @@ class NeuvolPreferences(bpy.types.AddonPreferences):
     render_device: bpy.props.EnumProperty(
         name="Render Device",
         description="Where the viewport preview, Render Neural Volume and Decode to Volume evaluate the network",
-        items=[("auto", "Auto", "The CUDA ray marcher when an NVIDIA GPU and cuda-python are available, else CPU"),
+        items=[("auto", "Auto", "CUDA when an NVIDIA GPU and cuda-python are available, else Blender's GPU "
+                                "module on a hardware GPU, else the CPU"),
                ("cpu", "CPU", "Always the CPU renderer"),
-               ("cuda", "CUDA", "The CUDA ray marcher; an error when it is not available")],
+               ("cuda", "CUDA", "The CUDA ray marcher; an error when it is not available"),
+               ("gpu", "GPU", "GPU — Blender's GPU module, any vendor (OpenGL, Metal, Vulkan); decoding "
+                              "stays on the CPU")],
         default="auto",
     )
 

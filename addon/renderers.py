@@ -26,9 +26,14 @@ def notice_once(message: str) -> None:
 
 
 def _release(renderers: list) -> None:
-    """Free evicted renderers' GPU memory off the UI thread: close() waits for a pass in progress."""
-    if renderers:
-        threading.Thread(target=lambda: [r.close() for r in renderers], daemon=True).start()
+    """Free evicted renderers' GPU memory off the UI thread (close() waits for a pass in
+    progress), except Blender's GPU module's, which only its own thread may free."""
+    for r in renderers:
+        if r.main_thread:
+            r.close()
+    others = [r for r in renderers if not r.main_thread]
+    if others:
+        threading.Thread(target=lambda: [r.close() for r in others], daemon=True).start()
 
 
 def asset_renderer(asset, purpose: str):

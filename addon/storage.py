@@ -39,6 +39,7 @@ PATHS_KEY = "neuvol_paths"
 PATH_PROPS = ("asset_path", "source_path")
 
 _cache: dict[int, tuple[tuple, object]] = {}
+_snapshots: dict[int, tuple[tuple, object]] = {}  # object session_uid -> (preview_version, Asset)
 
 
 # ---------------------------------------------------------------------------------- paths
@@ -201,6 +202,53 @@ def load_object_asset(obj):
         where = f" ({path} does not exist)" if path is not None else ""
         raise NeuvolError(f"{obj.name}: no compressed asset yet{where}; run Compress first")
     _cache[obj.session_uid] = (key, asset)
+    return asset
+
+
+def training_snapshot(obj) -> Path | None:
+    """The snapshot file (core/snapshots.py) of `obj`'s training in progress, when it has one."""
+    from ..core.snapshots import snapshot_path
+    from .jobs import job_of
+
+    path = asset_file(obj) if job_of(obj, "Training") is not None else None
+    snap = snapshot_path(path) if path is not None else None
+    return snap if snap is not None and snap.is_file() else None
+
+
+def has_preview(obj) -> bool:
+    """Whether the viewport has something of `obj` to show: its asset or a training snapshot."""
+    return has_asset(obj) or training_snapshot(obj) is not None
+
+
+def preview_version(obj) -> tuple:
+    """asset_version of what the viewport shows (preview_asset)."""
+    snap = training_snapshot(obj)
+    if snap is not None:
+        try:
+            stat = snap.stat()
+            return ("snapshot", str(snap), stat.st_mtime_ns, stat.st_size)
+        except FileNotFoundError:  # training just finished and removed it
+            pass
+    return asset_version(obj)
+
+
+def preview_asset(obj):
+    """What the viewport shows of `obj`: the training's latest snapshot while it trains (the
+    volume sharpens as the network learns), else the asset."""
+    from ..core.asset import load_asset_bytes
+
+    key = preview_version(obj)
+    if key[0] != "snapshot":
+        return load_object_asset(obj)
+    cached = _snapshots.get(obj.session_uid)
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    try:
+        asset = load_asset_bytes(Path(key[1]).read_bytes(), name=key[1])
+    except FileNotFoundError:
+        return load_object_asset(obj)
+    _snapshots.clear()  # one training's snapshot per object is plenty; a finished one is garbage
+    _snapshots[obj.session_uid] = (key, asset)
     return asset
 
 

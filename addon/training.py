@@ -57,6 +57,9 @@ BOOTSTRAP = (
 )
 
 
+SNAPSHOT_EVERY_S = 3.0  # how often training saves the network so far for the viewport (core/snapshots.py)
+
+
 def module_command(python: str, root: str | os.PathLike, module: str, args: list[str], package: str = "neuvol",
                    handed: dict[str, str] | None = None) -> list[str]:
     """argv that runs `<package>.<module> ARGS` from the package directory `root` in `python`."""
@@ -71,7 +74,8 @@ def cli_command(python: str, root: str | os.PathLike, args: list[str], package: 
 
 def compress_args(source: str, output: str, ratio: float, time_limit: float, device: str,
                   max_bytes: int = 0, shape: tuple[int, int, int] | None = None, dtype: str = "",
-                  grid: str = "", frames: str = "", keyframe_every: int = 10, train_every: int = 1) -> list[str]:
+                  grid: str = "", frames: str = "", keyframe_every: int = 10, train_every: int = 1,
+                  snapshot_every: float = SNAPSHOT_EVERY_S) -> list[str]:
     """CLI arguments for one compression run with JSON-lines progress.
 
     The size target is `max_bytes` when it is set (> 0), else `ratio` (the CLI takes one of them).
@@ -80,6 +84,8 @@ def compress_args(source: str, output: str, ratio: float, time_limit: float, dev
     args = ["compress", source, "-o", output]
     args += ["--max-bytes", str(int(max_bytes))] if max_bytes > 0 else ["--ratio", f"{ratio:g}"]
     args += ["--time-limit", f"{time_limit:g}", "--device", device, "--progress", "jsonl"]
+    if snapshot_every > 0:
+        args += ["--snapshot-every", f"{snapshot_every:g}"]
     if shape is not None:
         args += ["--shape", *(str(int(n)) for n in shape)]
     if dtype:

@@ -106,6 +106,11 @@ def cmd_compress(args) -> int:
     reporter = {"bar": ProgressBar(), "jsonl": JsonLines(), "none": None}[args.progress]
     if args.progress == "bar" and (args.json or not sys.stderr.isatty()):
         reporter = None
+    snapshot = None
+    if args.snapshot_every > 0:
+        from .snapshots import SnapshotWriter, snapshot_path
+
+        snapshot = SnapshotWriter(snapshot_path(out), args.snapshot_every)
     with stop_requests(stdin=args.progress == "jsonl") as stopping:
         try:
             if sequence:
@@ -116,13 +121,16 @@ def cmd_compress(args) -> int:
                     print(f"{volume.source}: {len(f)} frames ({f[0]}-{f[-1]}) in a "
                           f"{'x'.join(map(str, volume.dims))} box, {volume.nbytes} voxel bytes; a keyframe every "
                           f"{settings.keyframe_every}, training on every {settings.train_every}", file=sys.stderr)
-                result = compress_sequence(volume, settings, progress=reporter, should_stop=stopping)
+                result = compress_sequence(volume, settings, progress=reporter, should_stop=stopping,
+                                           snapshot=snapshot)
             else:
-                result = compress(volume, settings, progress=reporter, should_stop=stopping)
+                result = compress(volume, settings, progress=reporter, should_stop=stopping, snapshot=snapshot)
+            save_asset(result.asset, out)
         finally:
             if reporter is not None:
                 reporter.close()
-        save_asset(result.asset, out)
+            if snapshot is not None:
+                snapshot.remove()
         summary = {**result.summary(), "output": str(out), "input": args.input}
         if args.progress == "jsonl":
             JsonLines().emit({"event": "done", **summary})
@@ -390,6 +398,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bar on a terminal's stderr, or JSON lines on stdout for programs (which may "
                         "send 'stop' on stdin to stop early and keep the best model)")
     c.add_argument("--json", action="store_true", help="print the summary as JSON")
+    c.add_argument("--snapshot-every", type=float, default=0.0, metavar="SECONDS",
+                   help="while training, save the network so far every SECONDS beside the output "
+                        "(NAME.training.nvol, removed at the end) for a viewer to show; 0: off")
     t = c.add_argument_group("sequences (INPUT is name_####.vdb, name_%%04d.vdb or a directory of frames)")
     _sequence_args(t)
     t.add_argument("--keyframe-every", type=int, help="a latent grid every K-th frame, and at the last (default 10)")

@@ -156,9 +156,24 @@ def _seal(asset: Asset, quality: dict, source_bytes: int, limit: int | None) -> 
     return load_asset_bytes(blob), blob
 
 
+def _snapshots(snapshot, build: Callable) -> Callable | None:
+    """The trainer's on_epoch for a SnapshotWriter (core/snapshots.py): the model as an asset when
+    one is due."""
+    if snapshot is None:
+        return None
+
+    def on_epoch(model, epoch: int) -> None:
+        if snapshot.due():
+            snapshot.write(build(model), epoch)
+
+    return on_epoch
+
+
 def compress(volume: Volume, settings: CompressSettings,
-             progress: Callable | None = None, should_stop: Callable[[], bool] | None = None) -> CompressResult:
-    """Compress one volume into an asset that fits the size target."""
+             progress: Callable | None = None, should_stop: Callable[[], bool] | None = None,
+             snapshot=None) -> CompressResult:
+    """Compress one volume into an asset that fits the size target. `snapshot`: a
+    core/snapshots.SnapshotWriter that saves the network as it learns."""
     from .trainer import train  # torch is imported only when training
 
     data, value_range = normalise(volume)
@@ -168,7 +183,8 @@ def compress(volume: Volume, settings: CompressSettings,
     if limit is not None:
         cfg = fit_latent_res(cfg, volume.dims, limit, brick, source=volume.source)
     ts = _train_settings(settings)
-    result = train(data, cfg, ts, progress=progress, should_stop=should_stop)
+    on_epoch = _snapshots(snapshot, lambda model: build_asset(model, cfg, volume, value_range, {}))
+    result = train(data, cfg, ts, progress=progress, should_stop=should_stop, on_epoch=on_epoch)
     header = {
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "source": _source_info(volume),
@@ -213,7 +229,7 @@ SEQUENCE_HEADER_PER_FRAME = 12
 
 
 def compress_sequence(seq, settings: CompressSettings, progress: Callable | None = None,
-                      should_stop: Callable[[], bool] | None = None) -> CompressResult:
+                      should_stop: Callable[[], bool] | None = None, snapshot=None) -> CompressResult:
     """Compress a VolumeSequence (core/sequence_io.py) into one asset with a latent grid per
     keyframe; the size target covers all source frames' voxel bytes."""
     from .trainer import FrameTimes, train
@@ -245,7 +261,8 @@ def compress_sequence(seq, settings: CompressSettings, progress: Callable | None
     stack = (seq.data[trained].astype(np.float32) - np.float32(lo)) / scale
     ts = _train_settings(settings)
     times = FrameTimes(tuple(float(frames[i]) for i in trained), tuple(keys))
-    result = train(stack, cfg, ts, progress=progress, should_stop=should_stop, times=times)
+    on_epoch = _snapshots(snapshot, lambda model: build_asset(model, cfg, seq, (lo, hi), {}, keys))
+    result = train(stack, cfg, ts, progress=progress, should_stop=should_stop, times=times, on_epoch=on_epoch)
     del stack
     header = {
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),

@@ -143,9 +143,11 @@ def train(
     progress: Callable[[Progress], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
     times: FrameTimes | None = None,
+    on_epoch: Callable[[torch.nn.Module, int], None] | None = None,
 ) -> TrainResult:
     """Fit a network to a normalised (Z, Y, X) float32 volume in [0, 1], or, with `times`, to a
-    (T, Z, Y, X) stack of frames with one latent grid per keyframe."""
+    (T, Z, Y, X) stack of frames with one latent grid per keyframe. `on_epoch(model, epoch)`
+    sees the model as it is after each epoch (training snapshots)."""
     s = settings
     torch.manual_seed(s.seed)
     torch.set_num_threads(s.threads or len(os.sched_getaffinity(0)))
@@ -219,6 +221,9 @@ def train(
         if progress is not None:
             eta = elapsed / max(frac, 1e-9) * (1 - frac)
             progress(Progress(epoch, s.epochs, ep_loss, _psnr(ep_mse), elapsed, eta, frac, frames))
+        if on_epoch is not None and stopped == "epochs":
+            model.eval()
+            on_epoch(model, epoch)
         if stopped != "epochs":
             break
     if best_state is not None:

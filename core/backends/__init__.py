@@ -3,7 +3,9 @@
 Backends (`Backend`: a name, a `status()` that says whether it is usable and why not, and
 factories for a point sampler and a renderer of an asset) are registered by name, once:
 "cuda" (the NVIDIA GPU through the driver API) and "cuda-emulator" (the same kernels compiled as
-C++ and run on the CPU: a check of the GPU path on any machine, never chosen by "auto").
+C++ and run on the CPU: a check of the GPU path on any machine, never chosen by "auto"); the
+Blender add-on adds "gpu" (the GLSL marcher on Blender's GPU module, any vendor), which renders
+only (point sampling stays on the CPU) and only on Blender's main thread (`main_thread`).
 
 One rule for every consumer (`neuvol render/decode/evaluate`, the Blender render, preview and
 decode): `device="cpu"` never touches a GPU backend; a backend's name insists and fails with the
@@ -34,9 +36,11 @@ Notify = Callable[[str], None]
 class Backend:
     name: str
     status: Callable[[], tuple[bool, str]]  # (usable, description or the reason it is not)
-    sampler: Callable[[object], object]     # asset -> object with sample(u, time), close()
+    sampler: Callable[[object], object] | None  # asset -> object with sample(u, time), close(); None: CPU
     renderer: Callable[[object], object]    # asset -> object with render(camera, tf, settings, box, time), close()
     automatic: bool = True                  # whether "auto" may choose it
+    main_thread: bool = False               # its objects must be called on the thread that owns the GPU context
+    auto_status: Callable[[], tuple[bool, str]] | None = None  # whether "auto" should take it (default: status)
 
 
 _REGISTRY: dict[str, Backend] = {}
@@ -72,8 +76,9 @@ def _quiet(_message: str) -> None:
     pass
 
 
-def choose(device: str, notify: Notify = _quiet, what: str = "evaluating") -> Backend | None:
-    """The backend for `device`, or None for the CPU; raises when a named backend is not usable."""
+def choose(device: str, notify: Notify = _quiet, what: str = "evaluating", sampling: bool = False) -> Backend | None:
+    """The backend for `device`, or None for the CPU; raises when a named backend is not usable.
+    `sampling`: for point sampling, which a render-only backend leaves to the CPU (with a notice)."""
     if device == "cpu":
         return None
     if device != "auto":
@@ -83,12 +88,15 @@ def choose(device: str, notify: Notify = _quiet, what: str = "evaluating") -> Ba
         ok, why = backend.status()
         if not ok:
             raise BackendUnavailable(f"{device} requested but not usable: {why}")
+        if sampling and backend.sampler is None:
+            notify(f"{what} on the CPU ({device} renders only)")
+            return None
         return backend
     reasons = []
     for backend in _REGISTRY.values():
-        if not backend.automatic:
+        if not backend.automatic or (sampling and backend.sampler is None):
             continue
-        ok, why = backend.status()
+        ok, why = (backend.auto_status or backend.status)()
         if ok:
             return backend
         reasons.append(why)
@@ -109,18 +117,24 @@ class _Fallback:
     """The GPU object until the GPU path fails, then (under "auto") the CPU for good."""
 
     what = "evaluating"
+    sampling = False
 
     def __init__(self, asset, device: str, notify: Notify):
         self.asset, self.device, self.notify = asset, device, notify
         self.lock = threading.RLock()  # close() also runs inside a failing call
         self.gpu = None
-        self._backend = choose(device, notify, self.what)
+        self._backend = choose(device, notify, self.what, sampling=self.sampling)
         if self._backend is not None:
             self.gpu = self._try_gpu(lambda _: self._make_gpu(self._backend))
 
     @property
     def backend(self) -> str:
         return "cpu" if self.gpu is None else self._backend.name
+
+    @property
+    def main_thread(self) -> bool:
+        """Whether calls must come from the thread that owns Blender's GPU context."""
+        return self.gpu is not None and self._backend.main_thread
 
     def _try_gpu(self, call: Callable):
         """call(gpu), or None after switching to the CPU when the GPU path fails under "auto"."""
@@ -152,6 +166,8 @@ class _Fallback:
 class PointSampler(_Fallback):
     """`sample(u, time)`: normalised density in [0, 1] at u (N, 3), from the point-sampling kernel
     or the CPU evaluator (core/evaluator.Evaluator), which agree to 1e-2 of the range."""
+
+    sampling = True
 
     def __init__(self, asset, device: str = "auto", notify: Notify = _quiet):
         from ..evaluator import Evaluator
@@ -202,6 +218,14 @@ class AssetRenderer(_Fallback):
 
             box = np.eye(4) if box_to_world is None else box_to_world
             return render(self.field(time), camera, tf, settings, box, progress)
+
+    def march(self, camera, tf, settings=None, box_to_world=None, time: float | None = None):
+        """The frame left on the GPU for drawing (the "gpu" backend's `march`), or None where the
+        backend has none (the CPU, CUDA) or has just fallen back: then use render()."""
+        with self.lock:
+            if self.gpu is None or not hasattr(self.gpu, "march"):
+                return None
+            return self._try_gpu(lambda g: g.march(camera, tf, settings, box_to_world, time))
 
 
 def _on(device_factory):

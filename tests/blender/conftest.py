@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from support.blender import MODULE, REPO, USER_DIR, bpy, data_file
-from support.requirements import require_module
+from support.requirements import require_egl, require_module
 from support.tools import load_tool
 
 
@@ -76,6 +76,25 @@ def blank(addon):
 
 
 
+
+
+@pytest.fixture(scope="session")
+def gpu_ready(addon, tmp_path_factory):
+    """Headless bpy has no GPU context until something renders; a 4x4 Workbench frame makes one
+    (Mesa's EGL: llvmpipe here). Returns the gpu module."""
+    require_egl()
+    bpy.ops.wm.read_homefile(app_template="", use_empty=True)
+    scene = bpy.context.scene
+    scene.render.engine = "BLENDER_WORKBENCH"
+    scene.render.resolution_x = scene.render.resolution_y = 4
+    cam = bpy.data.objects.new("c", bpy.data.cameras.new("c"))
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    scene.render.filepath = str(tmp_path_factory.mktemp("wb") / "wb.png")
+    bpy.ops.render.render(write_still=True)
+    import gpu
+
+    return gpu
 
 
 @pytest.fixture(scope="session")

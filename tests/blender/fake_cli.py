@@ -3,11 +3,16 @@
 It lets the subprocess, progress and cancel plumbing be tested in milliseconds: one progress line
 per "epoch" (EPOCHS of DELAY seconds each), a `stop` line on stdin (or SIGINT/SIGTERM) stops early, and it always ends with
 "done" after writing the output file. An input whose name contains "bad" fails like a user error.
+With --snapshot-every and --snapshot-from ASSET it leaves a copy of that real asset as the
+training snapshot (NAME.training.nvol) after the first epoch and removes it at the end, as the
+real CLI does.
 With --frames (A-B or A,B,...) it reports a sequence: training frames in every progress line (every
 --train-every-th), the frame count and keyframes (every --keyframe-every-th and the last) in "done".
 """
 import argparse
 import json
+import os
+import shutil
 import signal
 import sys
 import threading
@@ -43,7 +48,10 @@ def main():
     parser.add_argument("--train-every", type=int, default=1)
     parser.add_argument("--epochs", type=int, default=5)
     parser.add_argument("--delay", type=float, default=0.01)
+    parser.add_argument("--snapshot-every", type=float, default=0.0)
+    parser.add_argument("--snapshot-from")
     args = parser.parse_args()
+    snapshot = args.output[:-len(".nvol")] + ".training.nvol" if args.snapshot_from else None
     if "bad" in args.input:
         print(f"neuvol: error: {args.input}: not a volume", file=sys.stderr)
         return 2
@@ -61,12 +69,17 @@ def main():
             break
         time.sleep(args.delay)
         done_epochs = epoch
+        if snapshot and epoch == 1:
+            shutil.copyfile(args.snapshot_from, snapshot + ".tmp")
+            os.replace(snapshot + ".tmp", snapshot)
         print(json.dumps({"event": "progress", "epoch": epoch, "epochs": args.epochs, "loss": 1.0 / epoch,
                           "psnr_db": 20.0 + epoch, "elapsed_s": epoch * args.delay,
                           "eta_s": (args.epochs - epoch) * args.delay, "fraction": epoch / args.epochs,
                           "frames": len(trained)}), flush=True)
     with open(args.output, "wb") as f:
         f.write(b"fake asset")
+    if snapshot and os.path.exists(snapshot):
+        os.remove(snapshot)
     print(json.dumps({"event": "done", "psnr_db": 20.0 + done_epochs, "ratio": args.ratio, "asset_bytes": 10,
                       "original_bytes": 1000, "train_seconds": done_epochs * args.delay, "epochs": done_epochs,
                       "output": args.output, "stopped": "cancelled" if stop else "epochs", **sequence}),

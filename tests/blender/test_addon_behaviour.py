@@ -393,3 +393,41 @@ def test_a_large_preset_fits_a_ramp_and_a_deleted_decode_comes_back(blank, fuel_
     bpy.data.objects.remove(obj.neuvol.decoded)
     assert bpy.ops.neuvol.decode_to_volume(resolution=(8, 8, 8)) == {"FINISHED"}
     assert obj.neuvol.decoded.users_collection  # made again and visible, not the deleted one
+
+
+def test_the_viewport_shows_the_training_snapshot_until_the_asset_is_saved(blank, tmp_path, fuel_asset):
+    """While an object trains, what the viewport draws is the training's latest snapshot
+    (NAME.training.nvol beside the asset); once training saved the asset, the asset."""
+    storage, training, jobs = addon_module("storage"), addon_module("training"), addon_module("jobs")
+    obj = imported(blank)
+    out = tmp_path / "fuel.nvol"
+    obj.neuvol.asset_path = str(out)
+    assert not storage.has_preview(obj)
+    args = training.compress_args("vol.raw", str(out), 50, 5, "cpu")
+    work = training.TrainingJob([sys.executable, str(FAKE_CLI), *args, "--epochs", "100000", "--delay", "0.01",
+                                 "--snapshot-from", str(fuel_asset)])
+    job = jobs.start(addon_module("ops_compress").track(obj, work))
+    snapshot = tmp_path / "fuel.training.nvol"
+    deadline = time.monotonic() + 30
+    while not snapshot.exists() and time.monotonic() < deadline:
+        jobs.tick()
+        time.sleep(0.02)
+    assert storage.has_preview(obj) and not storage.has_asset(obj)
+    assert storage.preview_version(obj)[:2] == ("snapshot", str(snapshot))
+    assert storage.preview_asset(obj).dims == (64, 33, 32)
+    overlay = addon_module("overlay")
+    during = overlay.view_key(*overlay_view(), obj)
+    jobs.cancel(job)
+    finish(job)
+    assert not snapshot.exists()
+    assert storage.preview_version(obj)[:2] == ("file", str(out))
+    assert overlay.view_key(*overlay_view(), obj) != during  # the preview restarts with the asset
+
+
+def overlay_view():
+    from types import SimpleNamespace
+
+    from mathutils import Matrix
+
+    return SimpleNamespace(width=8, height=6), SimpleNamespace(view_matrix=Matrix.Identity(4),
+                                                              window_matrix=Matrix.Identity(4))

@@ -206,7 +206,7 @@ def test_sequence_training_arguments_and_progress(blank, smoke_dir, tmp_path):
     source, args = ops_compress.training_args(obj, out, 200, 30, "cpu", 0, folder)
     # The training Python may have no OpenVDB: the frames are handed over as .npz files.
     assert args == ["compress", str(folder / "smoke_####.npz"), "-o", out, "--ratio", "200", "--time-limit", "30",
-                    "--device", "cpu", "--progress", "jsonl", "--frames", "1-5",
+                    "--device", "cpu", "--progress", "jsonl", "--snapshot-every", "3", "--frames", "1-5",
                     "--keyframe-every", "2", "--train-every", "2"]
     assert not any(folder.iterdir())  # written on the job's worker thread, not here
     source.write_handover()

@@ -12,7 +12,6 @@ import pytest
 from mathutils import Matrix, Vector
 
 from support.blender import MODULE, bpy
-from support.requirements import require_egl
 
 pytestmark = pytest.mark.blender
 
@@ -104,24 +103,6 @@ def test_a_changed_view_cancels_the_running_pass(addon):
     preview.request(("b",), slow)
     preview.thread.join(5)
     assert preview.rgba is not None and preview.level == 1
-
-
-@pytest.fixture(scope="module")
-def gpu_ready(addon, tmp_path_factory):
-    """Headless bpy has no GPU context until something renders; a 4x4 Workbench frame makes one."""
-    require_egl()
-    bpy.ops.wm.read_homefile(app_template="", use_empty=True)
-    scene = bpy.context.scene
-    scene.render.engine = "BLENDER_WORKBENCH"
-    scene.render.resolution_x = scene.render.resolution_y = 4
-    cam = bpy.data.objects.new("c", bpy.data.cameras.new("c"))
-    scene.collection.objects.link(cam)
-    scene.camera = cam
-    scene.render.filepath = str(tmp_path_factory.mktemp("wb") / "wb.png")
-    bpy.ops.render.render(write_still=True)
-    import gpu
-
-    return gpu
 
 
 def _draw(gpu, overlay, rgba, depth, projection, scene_depth: float):

@@ -36,7 +36,13 @@ def test_format_progress_shows_epoch_psnr_and_eta():
 def test_compress_args_follow_the_cli():
     args = compress_args("in.raw", "out.nvol", 100, 30, "auto", shape=(4, 5, 6), dtype="uint16")
     assert args == ["compress", "in.raw", "-o", "out.nvol", "--ratio", "100", "--time-limit", "30",
-                    "--device", "auto", "--progress", "jsonl", "--shape", "4", "5", "6", "--dtype", "uint16"]
+                    "--device", "auto", "--progress", "jsonl", "--snapshot-every", "3",
+                    "--shape", "4", "5", "6", "--dtype", "uint16"]
+    # The real CLI's parser takes them (the fake one only mimics it).
+    from neuvol.core.cli import build_parser
+
+    parsed = build_parser().parse_args(args)
+    assert parsed.snapshot_every == 3.0 and parsed.shape == [4, 5, 6]
     # The CLI takes one size target: a byte budget replaces the ratio.
     args = compress_args("in.vdb", "out.nvol", 100, 30, "cpu", max_bytes=4096, grid="temperature")
     assert args[4:6] == ["--max-bytes", "4096"] and "--ratio" not in args

@@ -18,6 +18,9 @@ from .requirements import require, require_module
 
 USER_DIR = tempfile.mkdtemp(prefix="neuvol-blender-user-")
 os.environ.setdefault("BLENDER_USER_RESOURCES", USER_DIR)
+# Mesa's llvmpipe (the headless GPU here) compiles the GLSL marcher's unrolled network in ~18 s
+# per shader variant with LLVM's optimiser, ~5 s without; the results are the same shader's.
+os.environ.setdefault("GALLIVM_PERF", "nopt")
 
 bpy = require_module("bpy", "the Blender tests need the PyPI bpy module")
 
