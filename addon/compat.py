@@ -73,4 +73,4 @@ def notes() -> list[str]:
     ok, why = openvdb_status()
     if ok:
         return []
-    return [f"No .vdb import, original preview or Decode to Volume: {why} (raw and npy work)"]
+    return [f"No .vdb import, original preview, Decode to Volume or native final render: {why} (raw and npy work)"]

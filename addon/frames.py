@@ -80,11 +80,19 @@ def on_depsgraph_update(scene, *_args) -> None:
 
 @bpy.app.handlers.persistent
 def on_frame_change(scene, *_args) -> None:
-    """frame_change_post: previews of sequence objects restart at the new time."""
+    """frame_change_post: previews of sequence objects restart at the new time, and objects
+    rendered as native volumes show the new frame."""
     if _has_sequence(scene):
         from . import overlay
 
         overlay.invalidate()
+    from .native_frames import show_frames
+    from .renderers import notice_once
+
+    try:
+        show_frames(scene, render=False)
+    except Exception as e:  # noqa: BLE001 - a frame change must not fail; say why once per text
+        notice_once(f"native volume frame not shown: {e}")
 
 
 HANDLERS = (("frame_change_post", on_frame_change), ("depsgraph_update_post", on_depsgraph_update))

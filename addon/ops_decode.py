@@ -1,9 +1,10 @@
 """Decode to Volume: write the asset out as a VDB (a sequence asset: one VDB per source frame) and
 show it as a native Volume object, so Cycles and EEVEE render it with the scene's lighting.
 
-The grid `density` holds the normalised density (0 = data min, 1 = data max), which is what a
-Principled Volume's density expects; its transform fills the normalised box, and the object sits
-under the neural-volume Empty with the cube mapping, so it lines up at any decode resolution.
+The grid `density` holds the normalised density (0 = data min, 1 = data max); the Volume object
+sits under the neural-volume Empty in the asset's voxel space, with a density per voxel that
+follows the Density Scale (`native_frames.py`), so it lines up and looks the same at any decode
+resolution and object scale.
 A sequence becomes a native Volume sequence (`name_####.vdb`, every whole frame from the first
 to the last keyframe) timed so that each scene frame shows the frame the neural object shows.
 """
@@ -15,11 +16,11 @@ import bpy
 
 from . import jobs
 from .background import WorkerJob
-from .compat import BLEND_RELATIVE, node_material, openvdb_status
+from .compat import BLEND_RELATIVE, openvdb_status
 from .frames import OFFSET_KEY, whole_frames
-from .objects import active_neural_object, native_volume_object, not_editable, play_as_sequence
+from .native_frames import ensure_world, show_file, voxel_index_to_local
+from .objects import active_neural_object, not_editable, play_as_sequence
 from .package import cache_dir
-from .placement import unit_index_to_world
 from .renderers import point_sampler
 from .reporting import reports_errors
 from .sequences import plays_natively
@@ -62,7 +63,7 @@ def decode_job(obj, dims: tuple[int, int, int], filepath: str) -> jobs.Job:
 
         os.makedirs(os.path.dirname(str(outputs[0][0])), exist_ok=True)
         try:
-            write_decoded(asset, outputs, dims, normalised=True, index_to_world=unit_index_to_world(dims),
+            write_decoded(asset, outputs, dims, normalised=True, index_to_world=voxel_index_to_local(dims, asset.dims),
                           sampler=sampler, progress=progress)
         finally:
             sampler.close()
@@ -71,48 +72,21 @@ def decode_job(obj, dims: tuple[int, int, int], filepath: str) -> jobs.Job:
         path = str(outputs[0][0])
         if obj is None:
             return f"decoded {job.label} into {path} (its object is gone)"
-        decoded = _show(obj, path)
+        decoded = show_file(obj, path, asset.dims)
+        scene = bpy.context.scene
+        if ensure_world(scene):
+            world_note = f"; added a black World to {scene.name} (Blender 5.0 renders VDB volumes invisible without one)"
+        else:
+            world_note = ""
         if frames is not None:
             play_as_sequence(decoded.data, frames[0], frames[-1], float(obj.get(OFFSET_KEY, 0.0)))
         else:
             decoded.data.is_sequence = False
         decoded.data.grids.load()
         what = f"{len(frames)} frames " if frames is not None else ""
-        return f"Decoded {obj.name}: {what}{dims[0]}x{dims[1]}x{dims[2]} into {path}"
+        return f"Decoded {obj.name}: {what}{dims[0]}x{dims[1]}x{dims[2]} into {path}{world_note}"
 
     return jobs.Job("Decoding", obj.name, WorkerJob(work), finish=finish, object_uid=obj.session_uid)
-
-
-def _show(obj, path: str):
-    """The object's decoded Volume object, made on first use (or when the artist deleted it),
-    now reading `path`."""
-    stored = path
-    if bpy.data.filepath:
-        try:
-            stored = bpy.path.relpath(path)
-        except ValueError:  # another drive on Windows
-            pass
-    decoded = obj.neuvol.decoded
-    if decoded is not None and decoded.type == "VOLUME" and decoded.users_collection:
-        decoded.data.filepath = stored
-    else:
-        decoded = native_volume_object(bpy.context, f"{obj.name} decoded", stored, obj, in_unit_box=True)
-        decoded.data.materials.append(volume_material("Neural Volume Decoded"))
-        obj.neuvol.decoded = decoded
-    return decoded
-
-
-def volume_material(name: str):
-    material = bpy.data.materials.get(name)
-    if material is None:
-        material = node_material(name)
-        nodes = material.node_tree.nodes
-        for node in list(nodes):
-            nodes.remove(node)
-        shader = nodes.new("ShaderNodeVolumePrincipled")
-        output = nodes.new("ShaderNodeOutputMaterial")
-        material.node_tree.links.new(shader.outputs["Volume"], output.inputs["Volume"])
-    return material
 
 
 class NEUVOL_OT_decode_to_volume(bpy.types.Operator):

@@ -1,8 +1,9 @@
 """Render Neural Volume: the active neural volume from the scene camera into a Blender Image.
 
 The image holds the renderer's premultiplied linear RGBA (row 0 at the top, flipped into
-Blender's bottom-up pixel order); optionally an EXR with RGBA and depth (Z) is written too, and
-the image is composited over the regular render result (`compositing.py`).
+Blender's bottom-up pixel order); optionally an EXR with RGBA and depth (Z) is written too. (A
+regular render, F12 or `blender -b`, puts neural volumes into its frames itself:
+`final_render.py`.)
 """
 from __future__ import annotations
 
@@ -11,7 +12,6 @@ import numpy as np
 
 from . import jobs
 from .background import WorkerJob
-from .compositing import composite_over_render
 from .look import object_box, render_settings, scene_camera, transfer_function
 from .objects import active_neural_object
 from .compat import BLEND_RELATIVE
@@ -21,29 +21,33 @@ from .storage import has_asset, load_object_asset
 IMAGE_NAME = "Neural Volume Render"
 
 
-def store_image(rgba: np.ndarray, name: str = IMAGE_NAME):
-    """Put a (H, W, 4) premultiplied float image into a float Blender Image (created or resized),
-    packed into the .blend as EXR: a generated image is not saved, so after reopening the file
-    the compositor would put opaque black over the render; packed as PNG it would lose the
-    float values."""
+def store_image(rgba: np.ndarray, name: str = IMAGE_NAME, pack: bool = True, data: bool = False):
+    """Put a (H, W, 4) premultiplied float image into a float Blender Image (created or resized).
+    pack: into the .blend as EXR (a generated image is not saved, so after reopening the file it
+    would be black; packed as PNG it would lose the float values), with a fake user. data: values, not colours
+    (Non-Color, no alpha: a depth image)."""
     height, width = rgba.shape[:2]
     image = bpy.data.images.get(name)
     if image is None or image.size[0] != width or image.size[1] != height or not image.is_float:
         if image is not None:
             bpy.data.images.remove(image)
         image = bpy.data.images.new(name, width, height, alpha=True, float_buffer=True)
-    image.alpha_mode = "PREMUL"
+    image.alpha_mode = "NONE" if data else "PREMUL"
+    if data:
+        image.colorspace_settings.is_data = True
     image.pixels.foreach_set(np.ascontiguousarray(rgba[::-1], dtype=np.float32).ravel())
     image.update()
-    image.file_format = "OPEN_EXR"
-    image.pack()
+    if pack:  # and kept when the file is saved, though nothing in it uses the image
+        image.file_format = "OPEN_EXR"
+        image.pack()
+        image.use_fake_user = True
     return image
 
 
 def render_job(context, obj, path: str) -> jobs.Job:
     """The scene camera's view of `obj`, rendered on a worker thread (Esc or Cancel stops it and
     nothing is stored), or at once on Blender's GPU module (it draws on the main thread only;
-    the frame takes milliseconds there); the image, EXR and composite are made when it is done."""
+    the frame takes milliseconds there); the image and EXR are made when it is done."""
     from ..core.image_io import save_exr
     from .frames import object_time
     from .renderers import asset_renderer
@@ -53,7 +57,6 @@ def render_job(context, obj, path: str) -> jobs.Job:
     camera = scene_camera(scene, context.evaluated_depsgraph_get())
     tf, settings, box, time = transfer_function(obj), render_settings(obj), object_box(obj), object_time(obj, scene)
     renderer = asset_renderer(asset, "render")
-    scene_name = scene.name
 
     def work(job):
         def progress(_result, fraction) -> bool:
@@ -69,13 +72,8 @@ def render_job(context, obj, path: str) -> jobs.Job:
     def finish(job, obj) -> str:
         result = job.work.result
         image = store_image(result.rgba)
-        message = (f"Rendered {job.label} into image '{image.name}' ({camera.width}x{camera.height}, "
-                   f"{result.seconds:.1f} s on the {renderer.backend.upper()})" + (f", {path}" if path else ""))
-        scene = bpy.data.scenes.get(scene_name)
-        if scene is not None and scene.neuvol.composite:
-            composite_over_render(scene, image)
-            message += ", composited over the render result"
-        return message
+        return (f"Rendered {job.label} into image '{image.name}' ({camera.width}x{camera.height}, "
+                f"{result.seconds:.1f} s on the {renderer.backend.upper()})" + (f", {path}" if path else ""))
 
     return jobs.Job("Rendering", obj.name, WorkerJob(work, inline=renderer.main_thread), finish=finish,
                     object_uid=obj.session_uid)

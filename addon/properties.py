@@ -20,15 +20,16 @@ def _embed_changed(self, context):
     sync_embedding(self.id_data)
 
 
-def _composite_changed(self, context):
-    from .compositing import composite_over_render, remove_composite
-    from .ops_render import IMAGE_NAME
+def _final_render_changed(self, context):
+    from .native_frames import show_frames, sync_render_visibility
+    from .renderers import notice_once
 
-    image = bpy.data.images.get(IMAGE_NAME)
-    if not self.composite:
-        remove_composite(self.id_data)
-    elif image is not None:
-        composite_over_render(self.id_data, image)
+    sync_render_visibility(self.id_data)
+    if self.final_render == "native":
+        try:
+            show_frames(context.scene, render=False)
+        except Exception as e:  # noqa: BLE001 - an update callback must not raise; say why once
+            notice_once(f"native volume frame not shown: {e}")
 
 
 def _redraw(self, context):
@@ -117,6 +118,13 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
                                          description="Ray-march the asset in the 3D viewport")
 
     # Decode/render outputs.
+    final_render: bpy.props.EnumProperty(
+        name="Final Render", default="neural", update=_final_render_changed,
+        description="How renders (F12, animations, blender -b) show this volume",
+        items=[("neural", "Neural", "Ray-march the asset at every rendered frame and composite it into the render "
+                                    "by depth (fast; no shadows or light on the scene)"),
+               ("native", "Native Volume", "Decode each rendered frame into a VDB that a native Volume object "
+                                           "shows, so the render engine lights it (shadows, scattering)")])
     decode_resolution: bpy.props.IntVectorProperty(name="Resolution", size=3, min=0, default=(0, 0, 0),
                                                    description="Voxels of the decoded VDB; 0 = the source's")
 
@@ -124,9 +132,10 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
 class NeuvolSceneSettings(bpy.types.PropertyGroup):
     exr_path: bpy.props.StringProperty(name="EXR", subtype="FILE_PATH", options=BLEND_RELATIVE,
                                        description="Also write the neural render (RGBA + depth) here; empty = don't")
-    composite: bpy.props.BoolProperty(name="Composite over Render", default=False, update=_composite_changed,
-                                      description="After Render Neural Volume, put its image in front of the "
-                                                  "regular render result in the compositor (Alpha Over)")
+    native_cache_mb: bpy.props.IntProperty(
+        name="Native Cache", default=2048, min=16, subtype="UNSIGNED",
+        description="Most megabytes of decoded frames (Final Render: Native Volume) kept in the neuvol_cache "
+                    "folder next to the .blend; the least recently used go first")
 
 
 CLASSES = (NeuvolObjectSettings, NeuvolSceneSettings)

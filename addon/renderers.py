@@ -37,8 +37,8 @@ def _release(renderers: list) -> None:
 
 
 def asset_renderer(asset, purpose: str):
-    """The renderer for `asset` ("preview" or "render"), rebuilt when the asset or the
-    preference changes."""
+    """The renderer for `asset` ("preview", "render": Render Neural Volume, "final": the frames
+    of a render), rebuilt when the asset or the preference changes."""
     from ..core.backends import AssetRenderer
 
     device = render_device()
@@ -57,6 +57,12 @@ def point_sampler(asset):
     from ..core.backends import PointSampler
 
     return PointSampler(asset, render_device(), notify=notice_once)
+
+
+def clear_purpose(purpose: str) -> None:
+    """Free the renderers of one purpose (a finished render's)."""
+    evicted = [_renderers.pop(k) for k in [k for k in _renderers if k[0] == purpose]]
+    _release(evicted)
 
 
 def clear() -> None:

@@ -125,9 +125,11 @@ class NEUVOL_PT_output(_NeuralSubPanel, bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         s = active_neural_object(context).neuvol
-        layout.prop(context.scene.neuvol, "exr_path")
-        layout.prop(context.scene.neuvol, "composite")
         obj = active_neural_object(context)
+        layout.prop(s, "final_render")
+        if s.final_render == "native":
+            layout.prop(context.scene.neuvol, "native_cache_mb")
+        layout.prop(context.scene.neuvol, "exr_path")
         job = jobs.job_of(obj, "Rendering")
         if job is not None:
             jobs.draw_progress(layout, job)

@@ -68,9 +68,7 @@ def main() -> int:
 
     bpy.ops.neuvol.decode_to_volume()
     print(f"decoded to native Volume object {s.decoded.name}: {s.decoded.data.filepath}")
-    # Cycles 5.0 renders leaf-node VDB data far thinner than its density (docs/blender.md, "Known
-    # problem"); a high density makes the decoded volume visible.
-    s.decoded.data.materials[0].node_tree.nodes["Principled Volume"].inputs["Density"].default_value = 20.0
+    s.final_render = "native"  # renders show the decoded volume, lit by Cycles, not the neural one
     sun = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN"))
     sun.data.energy = 5.0
     sun.rotation_euler = (0.6, 0.2, 0.8)

@@ -1,6 +1,6 @@
 """The add-on behaves like Blender's own tools: jobs survive renames and end cleanly on deletes and
 file reloads, cancel always keeps the model, undo/redo step over a job's result, a reopened file
-still composites its render, paths follow Save As, Save Copy, Append and libraries, duplicates
+keeps its render image and renders the volume, paths follow Save As, Save Copy, Append and libraries, duplicates
 train to their own files, linked objects are refused with a reason, every property explains
 itself, and transfer-function presets work like Blender's presets."""
 from __future__ import annotations
@@ -181,11 +181,12 @@ def _camera(context, size=(40, 30)):
 # --------------------------------------------------------------------------- files
 
 
-def test_reopened_file_composites_the_render_not_black(blank, fuel_asset, tmp_path):
+def test_a_reopened_file_keeps_its_render_image_and_renders_the_volume(blank, fuel_asset, tmp_path):
+    from neuvol.core.image_io import load_exr
+
     assert bpy.ops.neuvol.import_volume(filepath=str(fuel_asset)) == {"FINISHED"}
     blank.active_object.neuvol.density_scale = 3.0
     _camera(blank)
-    blank.scene.neuvol.composite = True
     assert bpy.ops.neuvol.render() == {"FINISHED"}
     before = np.empty(40 * 30 * 4, dtype=np.float32)
     bpy.data.images["Neural Volume Render"].pixels.foreach_get(before)
@@ -198,11 +199,15 @@ def test_reopened_file_composites_the_render_not_black(blank, fuel_asset, tmp_pa
     image.pixels.foreach_get(after)
     np.testing.assert_allclose(after, before, atol=1e-6)  # float EXR, not an 8-bit PNG and not black
 
-    compositing = addon_module("compositing")
-    tree, _ = compositing.compositor_tree(bpy.context.scene)
-    assert compositing.OVER_NODE in tree.nodes
-    bpy.context.scene.neuvol.composite = False  # turning it off leaves the compositor as it was
-    assert compositing.OVER_NODE not in tree.nodes and compositing.IMAGE_NODE not in tree.nodes
+    scene = bpy.context.scene  # and F12 of the reopened file shows the volume as rendered before
+    scene.render.engine = "CYCLES"
+    scene.cycles.samples = 1
+    scene.render.film_transparent = True
+    scene.render.image_settings.file_format = "OPEN_EXR"
+    scene.render.filepath = str(tmp_path / "f12.exr")
+    assert bpy.ops.render.render(write_still=True) == {"FINISHED"}
+    got, _ = load_exr(tmp_path / "f12.exr")
+    np.testing.assert_allclose(got, before.reshape(30, 40, 4)[::-1], atol=1e-4)
 
 
 def test_save_as_and_save_copy_keep_the_files_found(blank, fuel_asset, tmp_path):

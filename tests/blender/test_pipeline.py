@@ -98,11 +98,16 @@ def test_compress_decode_and_cycles_render(blank, volume_io, tmp_path):
     scene.render.film_transparent = True
     scene.render.image_settings.file_format = "OPEN_EXR"
     scene.render.filepath = str(tmp_path / "cycles.exr")
+    assert s.decoded.hide_render  # Final Render "neural": the decoded object would show twice
+    s.final_render = "native"
+    s.original.hide_render = True  # only the decoded volume renders
+    assert not s.decoded.hide_render
     bpy.ops.render.render(write_still=True)
     from neuvol.core.image_io import load_exr
 
     rgba, _ = load_exr(tmp_path / "cycles.exr")
     assert rgba[..., 3].max() > 0.01, "the decoded volume should show in Cycles"
+    assert scene.world is not None  # without one Cycles 5.0 renders VDB volumes invisible
 
 
 def test_vdb_import_and_from_volume_object(blank, volume_io, tmp_path):

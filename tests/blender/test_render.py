@@ -166,39 +166,21 @@ def emission_backdrop(context, color):
     return obj
 
 
-def test_neural_render_is_composited_over_the_render_result(blank, fuel_asset, tmp_path):
-    from neuvol.core.image_io import load_exr
-
+def test_render_neural_volume_stores_the_image_and_reuses_it(blank, fuel_asset):
     obj = import_asset(fuel_asset)
     obj.scale = (1.0, 0.6, 0.5)
     obj.location = (0.0, 0.0, 0.0)
     obj.neuvol.density_scale = 3.0
     add_camera(blank)
-    scene = blank.scene
-    scene.neuvol.composite = True
     assert bpy.ops.neuvol.render() == {"FINISHED"}
-    assert bpy.ops.neuvol.render() == {"FINISHED"}  # a second render reuses the nodes
+    image = bpy.data.images["Neural Volume Render"]
+    assert bpy.ops.neuvol.render() == {"FINISHED"}
+    assert bpy.data.images["Neural Volume Render"] == image and len(bpy.data.images) == 1
     pixels = np.empty(40 * 30 * 4, dtype=np.float32)
-    bpy.data.images["Neural Volume Render"].pixels.foreach_get(pixels)
+    image.pixels.foreach_get(pixels)
     neural = pixels.reshape(30, 40, 4)[::-1]
     assert 0.05 < neural[..., 3].max() and (neural[..., 3] == 0).any()
-
-    compositing = addon_module("compositing")
-    tree, _ = compositing.compositor_tree(scene)
-    assert sum(n.name == compositing.OVER_NODE for n in tree.nodes) == 1
-    backdrop = (0.2, 0.3, 0.4)
-    emission_backdrop(blank, backdrop)
-    scene.render.engine = "CYCLES"
-    scene.cycles.device = "CPU"
-    scene.cycles.samples = 1
-    scene.cycles.use_denoising = False
-    scene.render.film_transparent = False
-    scene.render.image_settings.file_format = "OPEN_EXR"
-    scene.render.filepath = str(tmp_path / "composited.exr")
-    bpy.ops.render.render(write_still=True)
-    got, _ = load_exr(tmp_path / "composited.exr")
-    want = neural + (1.0 - neural[..., 3:]) * np.array([*backdrop, 1.0], dtype=np.float32)
-    np.testing.assert_allclose(got, want, atol=2e-3)
+    assert image.is_float and image.alpha_mode == "PREMUL" and image.packed_file is not None
 
 
 def test_render_device_preference_picks_the_backend(blank, fuel_asset, monkeypatch):
