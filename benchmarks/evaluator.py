@@ -1,5 +1,6 @@
-"""CPU point-sampling throughput: the compiled evaluator vs a plain PyTorch forward of the same
-weights, measured side by side in one run (the ratio is what to read; the machine is noisy).
+"""CPU point-sampling throughput: the compiled evaluator (forward, and forward + adjoint
+gradient) vs PyTorch fp32 on the same weights, side by side in one run (the ratio is what to
+read; the machine is noisy), and the share of the machine's own FMA peak (benchmarks/fma_peak.py).
 
     python benchmarks/evaluator.py [--asset X.nvol] [--samples 4000000] [--repeats 3]
 """
@@ -12,6 +13,7 @@ import time
 import numba
 import numpy as np
 import torch
+from fma_peak import fma_peak_flops
 
 from neuvol.core.asset import Asset, LatentGrid, load_asset
 from neuvol.core.config import NetworkConfig
@@ -62,25 +64,36 @@ def main() -> None:
     tm = torch_model(asset)
     ut = torch.from_numpy(u)
     cores = len(os.sched_getaffinity(0))
+    cfg = asset.config
+    flops = 2 * sum(o * i for o, i in cfg.layer_shapes())  # per sample, the layers' multiply-adds
     rows = []
     for threads in sorted({1, cores}):
         numba.set_num_threads(threads)
         torch.set_num_threads(threads)
+        peak = fma_peak_flops(threads)
         ours = best_rate(lambda: ev.sample(u), len(u), args.repeats)
+        ours_grad = best_rate(lambda: ev.sample_with_gradient(u), len(u), args.repeats)
 
         def torch_forward():
             with torch.no_grad():
                 for i in range(0, len(ut), 1 << 18):
                     tm(ut[i:i + (1 << 18)]).clamp_(0, 1)
+
+        def torch_gradient():
+            for i in range(0, len(ut), 1 << 18):
+                x = ut[i:i + (1 << 18)].clone().requires_grad_(True)
+                torch.autograd.grad(tm(x).sum(), x)
         ref = best_rate(torch_forward, len(u), args.repeats)
-        rows.append((threads, ours, ref))
-    cfg = asset.config
+        ref_grad = best_rate(torch_gradient, len(u), args.repeats)
+        rows.append((threads, peak, ours, ref, ours_grad, ref_grad))
     print(f"network {cfg.hidden_layers}x{cfg.channels} {cfg.activation}, latent {cfg.latent_res}x{cfg.latent_features}, "
-          f"{args.samples} samples, best of {args.repeats}")
-    print("| threads | neuvol evaluator (M samples/s) | PyTorch fp32 forward (M samples/s) | speed-up |")
-    print("|---:|---:|---:|---:|")
-    for threads, ours, ref in rows:
-        print(f"| {threads} | {ours / 1e6:.2f} | {ref / 1e6:.2f} | {ours / ref:.1f}x |")
+          f"{flops} FLOP/sample in the layers, {args.samples} samples, best of {args.repeats}")
+    print("| threads | FMA peak GFLOP/s | forward M/s | PyTorch M/s | ratio | share of peak "
+          "| + adjoint gradient M/s | PyTorch autograd M/s | ratio |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for threads, peak, ours, ref, ours_grad, ref_grad in rows:
+        print(f"| {threads} | {peak / 1e9:.0f} | {ours / 1e6:.2f} | {ref / 1e6:.2f} | {ours / ref:.1f}x "
+              f"| {ours * flops / peak:.0%} | {ours_grad / 1e6:.2f} | {ref_grad / 1e6:.2f} | {ours_grad / ref_grad:.1f}x |")
 
 
 if __name__ == "__main__":

@@ -1,5 +1,7 @@
 """Frame time of the CPU renderer: 512x512 DVR of a 256^3 volume at step 0.5, with and without
-empty-space skipping (issue 3's target: <= 3 s per frame on 2 cores for the asset).
+empty-space skipping (target: <= 3 s per frame on 2 cores for the bonsai 1:100 asset). For an
+asset, the same frames are also rendered with PyTorch fp32 evaluating the same weights (the
+ratio is what to read), and the evaluator's share of the machine's FMA peak is printed.
 
     .venv/bin/python benchmarks/render.py                       # reference grid (bonsai)
     .venv/bin/python benchmarks/render.py --asset bonsai.nvol   # the compressed asset
@@ -37,6 +39,21 @@ def load(asset: str | None):
     return "grid bonsai 256^3", GridField.from_volume(volume), volume.normalised_to_world()
 
 
+class TorchField:
+    """The asset's network in PyTorch fp32 behind the renderer's Field protocol."""
+
+    def __init__(self, field):
+        import torch
+        from evaluator import torch_model
+
+        self.torch, self.dims, self.bricks = torch, field.dims, field.bricks
+        self.model = torch_model(field.asset)
+
+    def sample(self, u):
+        with self.torch.no_grad():
+            return self.model(self.torch.from_numpy(np.ascontiguousarray(u))).clamp_(0, 1).reshape(-1).numpy()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--asset", help=".nvol to render instead of the bonsai grid")
@@ -64,6 +81,21 @@ def main() -> None:
         print(f"{'on' if skip else 'off':>9} {best.seconds:8.2f} {best.samples:12d} "
               f"{best.samples / best.seconds / 1e6:11.2f} {(best.rgba[..., 3] > 0).mean():9.3f}")
     print(f"max |skip on - skip off| = {np.abs(images[True] - images[False]).max():.2e}")
+    if not args.asset:
+        return
+    import torch
+    from fma_peak import fma_peak_flops
+
+    torch.set_num_threads(1)  # one per tile thread
+    s = RenderSettings(step=args.step, threads=args.threads)
+    ours = min((render(field, camera, tf, s, box) for _ in range(args.repeat)), key=lambda r: r.seconds)
+    ref = render(TorchField(field), camera, tf, s, box)
+    flops = 2 * sum(o * i for o, i in field.asset.config.layer_shapes())
+    peak = fma_peak_flops(args.threads)
+    print(f"skipping on: neuvol {ours.seconds:.2f} s, PyTorch fp32 field {ref.seconds:.2f} s "
+          f"({ref.seconds / ours.seconds:.1f}x), max |difference| {np.abs(ours.rgba - ref.rgba).max():.1e}; "
+          f"{ours.samples / ours.seconds / 1e6:.2f} M samples/s = {ours.samples * flops / ours.seconds / peak:.0%} "
+          f"of the {peak / 1e9:.0f} GFLOP/s FMA peak of {args.threads} threads")
 
 
 if __name__ == "__main__":

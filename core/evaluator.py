@@ -1,11 +1,13 @@
 """Forward (and adjoint) pass of a quantised fV-SRN asset on the CPU: decode, point sampling and
 the CPU renderer all go through here, so none of them needs torch.
 
-Samples go through in chunks that stay in cache: numba kernels (`kernels_cpu`) encode them and
-apply activations, numpy's BLAS does the layer products. This module prepares the float32
-weights and latent tables once per asset and handles time.
+One fused numba kernel (`kernels_cpu.forward`) runs the whole network per tile of samples,
+forward and adjoint. This module packs the float32 weights and latent tables once per asset and
+handles time.
 """
 from __future__ import annotations
+
+import threading
 
 import numpy as np
 
@@ -13,7 +15,6 @@ from . import kernels_cpu
 from .asset import Asset
 from .errors import NeuvolError
 
-CHUNK = 16384  # samples per pass: activations of a chunk stay in the L2/L3 cache
 
 
 def time_weights(asset: Asset, time: float | None) -> tuple[int, int, float, float]:
@@ -30,16 +31,31 @@ def time_weights(asset: Asset, time: float | None) -> tuple[int, int, float, flo
     return a, b, float(wb), float(tn)
 
 
+# numba's parallel kernels must not be entered from two threads at once (its workqueue layer
+# aborts): two decodes in Blender run on two job threads. Each call already uses every core.
+_PARALLEL = threading.Lock()
+
+
 class Evaluator:
     """Evaluates an asset's network at arbitrary normalised positions (and times)."""
 
-    def __init__(self, asset: Asset):
+    def __init__(self, asset: Asset, parallel: bool = True):
+        """parallel: spread each call over every core; False runs on the calling thread without
+        the GIL, for callers with threads of their own (the renderer)."""
         self.asset = asset
+        self._forward = kernels_cpu.forward if parallel else kernels_cpu.forward_serial
+        self._lock = _PARALLEL if parallel else None
         cfg = asset.config
         self.cfg = cfg
-        self.wt = [np.ascontiguousarray(np.asarray(w, np.float32).T) for w in asset.weights]
-        self.w = [np.ascontiguousarray(np.asarray(w, np.float32)) for w in asset.weights]
-        self.b = [np.asarray(b, np.float32) for b in asset.biases]
+        # Every layer's (out, in) matrix and its transpose (the adjoint's), one after the other;
+        # layout rows: out, in, offset into both, offset into the biases.
+        shapes = cfg.layer_shapes()
+        self.w = np.concatenate([np.asarray(w, np.float32).ravel() for w in asset.weights])
+        self.wt = np.concatenate([np.asarray(w, np.float32).T.ravel() for w in asset.weights])
+        self.b = np.concatenate([np.asarray(b, np.float32).ravel() for b in asset.biases])
+        sizes = [o * i for o, i in shapes]
+        self.layout = np.array([(o, i, sum(sizes[:k]), sum(s[0] for s in shapes[:k]))
+                                for k, (o, i) in enumerate(shapes)], dtype=np.int64)
         # Latent tables (texels, F): the quantised bytes themselves (decoded after interpolation,
         # like the CUDA texture path), and float copies only to blend keyframes in time.
         f = cfg.latent_features
@@ -51,8 +67,7 @@ class Evaluator:
         self._zeros = np.zeros(f, np.float32)
         self.res = np.array(cfg.latent_res, dtype=np.int64)
         self.act = kernels_cpu.ACT_IDS[cfg.activation]
-        self._blend_key: tuple | None = None
-        self._blend = None
+        self._blend: tuple | None = None
 
     def _table(self, a: int, b: int, wb: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(table, scale, offset) at a time: keyframe a's bytes, or a and b blended once per call."""
@@ -60,34 +75,42 @@ class Evaluator:
             k = a if wb == 0.0 else b
             return self.q_tables[k], self.scales[k], self.offsets[k]
         key = (a, b, wb)
-        if self._blend_key != key:
+        cached = self._blend  # (key, table), replaced as one: renderer threads read it at once
+        if cached is None or cached[0] != key:
             deq = [q * sc + of for q, sc, of in ((self.q_tables[k], self.scales[k], self.offsets[k]) for k in (a, b))]
-            self._blend = ((1 - np.float32(wb)) * deq[0] + np.float32(wb) * deq[1]).astype(np.float32)
-            self._blend_key = key
-        return self._blend, self._ones, self._zeros
+            cached = (key, ((1 - np.float32(wb)) * deq[0] + np.float32(wb) * deq[1]).astype(np.float32))
+            self._blend = cached
+        return cached[1], self._ones, self._zeros
 
     def _inputs(self, u: np.ndarray, time: float | None):
         a, b, wb, tn = time_weights(self.asset, time)
         u = np.ascontiguousarray(u, dtype=np.float32).reshape(-1, 3)
         return u, np.float32(tn), self._table(a, b, wb)
 
-    def _encode(self, u: np.ndarray, tn, table) -> np.ndarray:
-        tab, scale, off = table
+    def encode(self, u: np.ndarray, time: float | None = None) -> np.ndarray:
+        """What the first layer sees at u (N, 3): (N, input width) [p, t, sin, cos, latent]."""
+        u, tn, (tab, scale, off) = self._inputs(u, time)
         h = np.empty((u.shape[0], self.cfg.input_width), dtype=np.float32)
         kernels_cpu.encode(u, tn, self.cfg.fourier_features, self.res, tab, scale, off, h)
         return h
 
+    def _run(self, u: np.ndarray, time: float | None, with_grad: bool) -> tuple[np.ndarray, np.ndarray]:
+        u, tn, (tab, scale, off) = self._inputs(u, time)
+        out = np.empty(u.shape[0], dtype=np.float32)
+        grad = np.empty((u.shape[0] if with_grad else 0, 3), dtype=np.float32)
+        if u.shape[0]:
+            args = (u, tn, self.cfg.fourier_features, self.res, tab, scale, off, self.w, self.wt, self.b,
+                    self.layout, self.act, out, grad, with_grad)
+            if self._lock is None:
+                self._forward(*args)
+            else:
+                with self._lock:
+                    self._forward(*args)
+        return out, grad
+
     def sample_raw(self, u: np.ndarray, time: float | None = None) -> np.ndarray:
         """Unclamped network output (normalised units) at positions u (N, 3) in [0, 1]^3."""
-        u, tn, table = self._inputs(u, time)
-        out = np.empty(u.shape[0], dtype=np.float32)
-        for i in range(0, u.shape[0], CHUNK):
-            h = self._encode(u[i:i + CHUNK], tn, table)
-            for wt, b in zip(self.wt[:-1], self.b[:-1]):
-                h = h @ wt
-                kernels_cpu.bias_act(h, b, self.act)
-            out[i:i + CHUNK] = (h @ self.wt[-1])[:, 0] + self.b[-1][0]
-        return out
+        return self._run(u, time, False)[0]
 
     def sample(self, u: np.ndarray, time: float | None = None) -> np.ndarray:
         """Normalised density in [0, 1] at u (N, 3)."""
@@ -97,25 +120,7 @@ class Evaluator:
         """Values (N,) in [0, 1] and the analytic gradient d value / d u (N, 3) by the adjoint
         method: one backward pass through the MLP and the latent interpolation. The gradient is
         that of the unclamped network output, so shading stays defined where values clip."""
-        u, tn, table = self._inputs(u, time)
-        out = np.empty(u.shape[0], dtype=np.float32)
-        grad = np.empty((u.shape[0], 3), dtype=np.float32)
-        for i in range(0, u.shape[0], CHUNK):
-            uc = u[i:i + CHUNK]
-            h0 = self._encode(uc, tn, table)
-            h, pre = h0, []
-            for wt, b in zip(self.wt[:-1], self.b[:-1]):
-                h = h @ wt
-                p = np.empty_like(h)
-                kernels_cpu.bias_act_keep(h, b, self.act, p)
-                pre.append(p)
-            out[i:i + CHUNK] = (h @ self.wt[-1])[:, 0] + self.b[-1][0]
-            g = np.repeat(self.w[-1], len(uc), axis=0)
-            for w, p in zip(self.w[-2::-1], pre[::-1]):
-                kernels_cpu.times_act_grad(g, p, self.act)
-                g = g @ w
-            kernels_cpu.input_gradient(uc, g, h0, self.cfg.fourier_features, self.res, table[0], table[1],
-                                       grad[i:i + CHUNK])
+        out, grad = self._run(u, time, True)
         return np.clip(out, 0.0, 1.0), grad
 
 
@@ -162,14 +167,12 @@ def decode(asset: Asset, dims: tuple[int, int, int] | None = None, time: float |
 class AssetField:
     """The renderer's Field protocol (core/field.py) over an asset at one time."""
 
-    parallel = True  # the compiled kernels use every core within one call
-
     def __init__(self, asset: Asset, time: float | None = None):
         self.asset = asset
         self.time = time
         self.dims = tuple(asset.dims)
         self.bricks = asset.bricks if len(asset.keyframes) == 1 else None
-        self.evaluator = Evaluator(asset)
+        self.evaluator = Evaluator(asset, parallel=False)  # the renderer's tile threads share the cores
 
     def sample(self, u: np.ndarray) -> np.ndarray:
         return self.evaluator.sample(u, self.time)

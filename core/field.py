@@ -23,13 +23,12 @@ class Field(Protocol):
 
     dims: (X, Y, Z) voxels; step sizes and the finite-difference spacing are in these voxels.
     bricks: min/max brick grid for empty-space skipping, or None.
-    parallel: True when sample() already spreads one call over all cores (the compiled asset
-        evaluator); the renderer then marches tiles one at a time instead of in threads.
+    sample() is called from the renderer's tile threads at once: it must be thread-safe, and
+    should release the GIL for its heavy work (numpy does; the asset evaluator's kernel does).
     """
 
     dims: tuple[int, int, int]
     bricks: BrickGrid | None
-    parallel: bool
 
     def sample(self, u: np.ndarray) -> np.ndarray:
         """(N, 3) float32 coordinates x, y, z -> (N,) float32 normalised density."""
@@ -73,7 +72,6 @@ class GridField:
     values: (Z, Y, X) array already in normalised units (use `from_volume` for a `Volume`).
     """
 
-    parallel = False  # numpy per call; the renderer's tile threads provide the parallelism
 
     def __init__(self, values: np.ndarray, bricks: BrickGrid | None = None):
         v = np.ascontiguousarray(values, dtype=np.float32)

@@ -42,7 +42,7 @@ class RenderSettings:
     gradient_method: str = "fd"
     empty_space_skipping: bool = True
     tile_size: int = 64
-    batch_steps: int = 8
+    batch_steps: int = 16  # 512^2 bonsai asset: 3.1 s at 8, 2.8 s at 16 (fewer numpy calls per sample)
     threads: int = 0
     preview_scale: int = 0
     material: Material = dc_field(default_factory=Material)
@@ -169,7 +169,7 @@ def render(field: Field, camera: Camera, tf: TransferFunction, settings: RenderS
         brick=field.bricks.brick if skip is not None else 1,
         inv_box3=inv_box[:3, :3], box_to_world=m, view_row=camera.view_matrix[2].copy(),
         material=settings.material)
-    threads = 1 if getattr(field, "parallel", False) else (settings.threads or os.cpu_count() or 1)
+    threads = settings.threads or os.cpu_count() or 1
     total = 0
     w, h = camera.width, camera.height
     if progress is not None and settings.preview_scale > 1:

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from neuvol.core.asset import Asset, LatentGrid
+from neuvol.core.asset import Asset
 from neuvol.core.compress import build_asset
 from neuvol.core.config import NetworkConfig
 from neuvol.core.evaluator import AssetField, Evaluator, decode, voxel_centres
@@ -120,7 +120,7 @@ def test_fourier_features_are_exact_at_every_octave():
     m = cfg.fourier_features
     u = positions(500)
     ev = Evaluator(torch_twin(cfg)[1])
-    h = ev._encode(u, np.float32(0.0), ev._table(0, 0, 0.0))
+    h = ev.encode(u)
     axes, octave = np.arange(m) % 3, np.arange(m) // 3
     angle = 2 * np.pi * (2.0 ** octave)[None, :] * u.astype(np.float64)[:, axes]
     want = np.concatenate([np.sin(angle), np.cos(angle)], axis=1)
@@ -128,3 +128,23 @@ def test_fourier_features_are_exact_at_every_octave():
     model = FVSRN(cfg)
     trained = model.encode(torch.from_numpy(u))[:, 4:4 + 2 * m].numpy()
     assert np.abs(trained - want).max() < 2e-6
+
+
+def test_the_evaluator_needs_only_numpy_and_numba(tmp_path):
+    """What Blender's Python has: decoding an asset works with neither torch nor SciPy
+    importable (the layer products are numba's own SIMD kernel, not BLAS through SciPy)."""
+    import subprocess
+    import sys
+
+    cfg = NetworkConfig(channels=16, hidden_layers=2, latent_features=16, latent_res=(4, 4, 4))
+    _, asset = torch_twin(cfg)
+    from neuvol.core.asset import save_asset
+
+    path = tmp_path / "a.nvol"
+    save_asset(asset, path)
+    # None in sys.modules makes any import of them fail, as in Blender where they are not installed.
+    code = ("import sys; sys.modules['torch'] = sys.modules['scipy'] = None;"
+            "from neuvol.core.asset import load_asset; from neuvol.core.evaluator import decode;"
+            f"v = decode(load_asset({str(path)!r}), (8, 8, 8)); print(v.shape)")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0 and "(8, 8, 8)" in run.stdout, run.stderr[-2000:]

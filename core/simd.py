@@ -1,0 +1,183 @@
+"""One SIMD micro-kernel for numba, written in LLVM IR: four rows of a layer product over a tile.
+
+Why not a plain loop: numba hands LLVM the accumulators as arrays in memory, and LLVM cannot
+prove they do not alias the input rows, so every multiply-add of the obvious loop loads and
+stores its accumulator (measured: 45 GFLOP/s on one core of the AVX-512 CI machine, against 82
+for this kernel, whose accumulators are SSA vectors that live in registers for the whole
+reduction). LLVM still picks the instructions (AVX-512, AVX2, NEON), so this is as portable as
+any numba code; numba's own `np.dot` would need SciPy, which Blender's Python lacks.
+"""
+from __future__ import annotations
+
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+T = 64          # samples per tile: the lane dimension of every row
+LANES = 16      # floats per LLVM vector (one AVX-512 register, two AVX2 / four NEON ones)
+BLOCK = 4       # output rows per call: 4 x T / LANES = 16 vector accumulators
+
+
+def _dense(block: int):
+    """The intrinsic for `block` output rows (see dense4)."""
+
+    @intrinsic
+    def dense(typingctx, x, w, woff, nin, y, o):
+        sig = types.void(x, w, woff, nin, y, o)
+
+        def codegen(context, builder, signature, args):
+            x_v, w_v, woff_v, nin_v, y_v, o_v = args
+            f32, i64, i32 = ir.FloatType(), ir.IntType(64), ir.IntType(32)
+            vec = ir.VectorType(f32, LANES)
+            fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec, vec, vec]),
+                                                 f"llvm.fma.v{LANES}f32")
+            data = [builder.bitcast(context.make_array(signature.args[k])(context, builder, v).data, f32.as_pointer())
+                    for k, v in ((0, x_v), (1, w_v), (4, y_v))]
+            xdata, wdata, ydata = data
+            per_row = T // LANES
+            zero = ir.Constant(vec, [0.0] * LANES)
+            row_len = ir.Constant(i64, T)
+
+            def vector_at(base, offset):
+                return builder.bitcast(builder.gep(base, [ir.Constant(i64, offset)]), vec.as_pointer())
+
+            entry = builder.block
+            loop = builder.append_basic_block("dense.loop")
+            done = builder.append_basic_block("dense.done")
+            builder.cbranch(builder.icmp_signed(">", nin_v, ir.Constant(i64, 0)), loop, done)
+
+            builder.position_at_end(loop)
+            i = builder.phi(i64)
+            i.add_incoming(ir.Constant(i64, 0), entry)
+            acc = []
+            for _ in range(block * per_row):
+                phi = builder.phi(vec)
+                phi.add_incoming(zero, entry)
+                acc.append(phi)
+            x_row = builder.gep(xdata, [builder.mul(i, row_len)])
+            xs = [builder.load(vector_at(x_row, v * LANES), align=4) for v in range(per_row)]
+            nxt = []
+            splat = ir.Constant(ir.VectorType(i32, LANES), [0] * LANES)
+            for k in range(block):
+                row = builder.add(o_v, ir.Constant(i64, k))
+                wk = builder.load(builder.gep(wdata, [builder.add(woff_v, builder.add(builder.mul(row, nin_v), i))]))
+                wb = builder.insert_element(ir.Constant(vec, ir.Undefined), wk, ir.Constant(i32, 0))
+                wb = builder.shuffle_vector(wb, ir.Constant(vec, ir.Undefined), splat)
+                nxt.extend(builder.call(fma, [xs[v], wb, acc[k * per_row + v]]) for v in range(per_row))
+            i_next = builder.add(i, ir.Constant(i64, 1))
+            i.add_incoming(i_next, loop)
+            for phi, value in zip(acc, nxt):
+                phi.add_incoming(value, loop)
+            builder.cbranch(builder.icmp_signed("<", i_next, nin_v), loop, done)
+
+            builder.position_at_end(done)
+            results = []
+            for value in nxt:  # phis first: LLVM wants them at the top of the block
+                out = builder.phi(vec)
+                out.add_incoming(zero, entry)
+                out.add_incoming(value, loop)
+                results.append(out)
+            for k in range(block):
+                y_row = builder.gep(ydata, [builder.mul(builder.add(o_v, ir.Constant(i64, k)), row_len)])
+                for v in range(per_row):
+                    builder.store(results[k * per_row + v], vector_at(y_row, v * LANES), align=4)
+            return context.get_dummy_value()
+
+        return sig, codegen
+
+    return dense
+
+
+dense4 = _dense(BLOCK)
+dense4.__doc__ = """y[o + k, :T] = sum_i w[woff + (o + k) * nin + i] * x[i, :T] for k < 4.
+
+x, y: float32 (rows, T) C-contiguous; w: float32 1-D. No bounds checks: the caller's layout
+guarantees o + 4 <= rows of y, nin <= rows of x and the weights' extent."""
+dense1 = _dense(1)  # one row: the output layer, and what is left of a layer after blocks of 4
+
+
+@intrinsic
+def corners16(typingctx, tab, rows, weights, f0, z):
+    """z[f0:f0 + 16] = sum_k weights[k] * tab[rows[k], f0:f0 + 16] over the 8 corners of a cell:
+    a trilinear interpolation of 16 latent features, one vector each way.
+
+    tab: uint8 (the quantised grid) or float32 (texels, F) C-contiguous; rows: int64 (8,);
+    weights: float32 (8,); z: float32 (F,).
+    No bounds checks: the caller keeps f0 + 16 <= F and the rows inside the table.
+    """
+    if not (isinstance(tab, types.Array) and tab.dtype in (types.uint8, types.float32)):
+        return None
+    sig = types.void(tab, rows, weights, f0, z)
+
+    def codegen(context, builder, signature, args):
+        tab_v, rows_v, weights_v, f0_v, z_v = args
+        f32, i64, i32, i8 = ir.FloatType(), ir.IntType(64), ir.IntType(32), ir.IntType(8)
+        vec, bytes16 = ir.VectorType(f32, 16), ir.VectorType(i8, 16)
+        fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec, vec, vec]), "llvm.fma.v16f32")
+        tab_a = context.make_array(signature.args[0])(context, builder, tab_v)
+        nfeat = builder.extract_value(tab_a.shape, 1)
+        quantised = signature.args[0].dtype == types.uint8
+        tdata = builder.bitcast(tab_a.data, (i8 if quantised else f32).as_pointer())
+        rdata = builder.bitcast(context.make_array(signature.args[1])(context, builder, rows_v).data, i64.as_pointer())
+        wdata = builder.bitcast(context.make_array(signature.args[2])(context, builder, weights_v).data, f32.as_pointer())
+        zdata = builder.bitcast(context.make_array(signature.args[4])(context, builder, z_v).data, f32.as_pointer())
+        splat = ir.Constant(ir.VectorType(i32, 16), [0] * 16)
+        acc = ir.Constant(vec, [0.0] * 16)
+        for k in range(8):
+            row = builder.load(builder.gep(rdata, [ir.Constant(i64, k)]))
+            ptr = builder.gep(tdata, [builder.add(builder.mul(row, nfeat), f0_v)])
+            if quantised:
+                qf = builder.uitofp(builder.load(builder.bitcast(ptr, bytes16.as_pointer()), align=1), vec)
+            else:
+                qf = builder.load(builder.bitcast(ptr, vec.as_pointer()), align=4)
+            wk = builder.load(builder.gep(wdata, [ir.Constant(i64, k)]))
+            wb = builder.insert_element(ir.Constant(vec, ir.Undefined), wk, ir.Constant(i32, 0))
+            wb = builder.shuffle_vector(wb, ir.Constant(vec, ir.Undefined), splat)
+            acc = builder.call(fma, [qf, wb, acc])
+        builder.store(acc, builder.bitcast(builder.gep(zdata, [f0_v]), vec.as_pointer()), align=4)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@intrinsic
+def corner_dots16(typingctx, tab, rows, g, f0, dots):
+    """dots[k] += sum_f g[f0 + f] * tab[rows[k], f0 + f] for the 8 corners and 16 features: the
+    latent interpolation's part of the input gradient, one vector product and sum per corner.
+
+    Types as for `corners16`; g: float32 (F,) (the gradient at the features, scaled); dots:
+    float32 (8,).
+    """
+    if not (isinstance(tab, types.Array) and tab.dtype in (types.uint8, types.float32)):
+        return None
+    sig = types.void(tab, rows, g, f0, dots)
+
+    def codegen(context, builder, signature, args):
+        tab_v, rows_v, g_v, f0_v, dots_v = args
+        f32, i64, i8 = ir.FloatType(), ir.IntType(64), ir.IntType(8)
+        vec, bytes16 = ir.VectorType(f32, 16), ir.VectorType(i8, 16)
+        reduce = cgutils.get_or_insert_function(builder.module, ir.FunctionType(f32, [f32, vec]),
+                                                "llvm.vector.reduce.fadd.v16f32")
+        tab_a = context.make_array(signature.args[0])(context, builder, tab_v)
+        nfeat = builder.extract_value(tab_a.shape, 1)
+        quantised = signature.args[0].dtype == types.uint8
+        tdata = builder.bitcast(tab_a.data, (i8 if quantised else f32).as_pointer())
+        rdata = builder.bitcast(context.make_array(signature.args[1])(context, builder, rows_v).data, i64.as_pointer())
+        gdata = builder.bitcast(context.make_array(signature.args[2])(context, builder, g_v).data, f32.as_pointer())
+        ddata = builder.bitcast(context.make_array(signature.args[4])(context, builder, dots_v).data, f32.as_pointer())
+        gv = builder.load(builder.bitcast(builder.gep(gdata, [f0_v]), vec.as_pointer()), align=4)
+        for k in range(8):
+            row = builder.load(builder.gep(rdata, [ir.Constant(i64, k)]))
+            ptr = builder.gep(tdata, [builder.add(builder.mul(row, nfeat), f0_v)])
+            if quantised:
+                qf = builder.uitofp(builder.load(builder.bitcast(ptr, bytes16.as_pointer()), align=1), vec)
+            else:
+                qf = builder.load(builder.bitcast(ptr, vec.as_pointer()), align=4)
+            prod = builder.fmul(gv, qf, flags=("fast",))
+            slot = builder.gep(ddata, [ir.Constant(i64, k)])
+            total = builder.call(reduce, [builder.load(slot), prod], fastmath=("fast",))
+            builder.store(total, slot)
+        return context.get_dummy_value()
+
+    return sig, codegen
