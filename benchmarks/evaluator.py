@@ -60,7 +60,6 @@ def main() -> None:
     args = ap.parse_args()
     asset = load_asset(args.asset) if args.asset else random_asset(NetworkConfig())
     u = np.random.default_rng(1).random((args.samples, 3), dtype=np.float32)
-    ev = Evaluator(asset)
     tm = torch_model(asset)
     ut = torch.from_numpy(u)
     cores = len(os.sched_getaffinity(0))
@@ -71,6 +70,7 @@ def main() -> None:
         numba.set_num_threads(threads)
         torch.set_num_threads(threads)
         peak = fma_peak_flops(threads)
+        ev = Evaluator(asset, parallel=threads > 1)  # parallel: the evaluator's pool, one thread per core
         ours = best_rate(lambda: ev.sample(u), len(u), args.repeats)
         ours_grad = best_rate(lambda: ev.sample_with_gradient(u), len(u), args.repeats)
 

@@ -7,7 +7,9 @@ handles time.
 """
 from __future__ import annotations
 
+import os
 import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -31,20 +33,28 @@ def time_weights(asset: Asset, time: float | None) -> tuple[int, int, float, flo
     return a, b, float(wb), float(tn)
 
 
-# numba's parallel kernels must not be entered from two threads at once (its workqueue layer
-# aborts): two decodes in Blender run on two job threads. Each call already uses every core.
-_PARALLEL = threading.Lock()
+PIECE = 1 << 16  # samples per pool task: long enough to amortise the hand-off, short enough to balance
+_pool: list[ThreadPoolExecutor] = []
+_pool_lock = threading.Lock()
+
+
+def _threads() -> ThreadPoolExecutor:
+    """One pool per process for spreading a call over the cores (the kernel releases the GIL)."""
+    with _pool_lock:
+        if not _pool:
+            _pool.append(ThreadPoolExecutor(max_workers=len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                                            else (os.cpu_count() or 1), thread_name_prefix="neuvol-eval"))
+        return _pool[0]
 
 
 class Evaluator:
     """Evaluates an asset's network at arbitrary normalised positions (and times)."""
 
     def __init__(self, asset: Asset, parallel: bool = True):
-        """parallel: spread each call over every core; False runs on the calling thread without
-        the GIL, for callers with threads of their own (the renderer)."""
+        """parallel: spread each call over every core; False runs on the calling thread (without
+        the GIL), for callers with threads of their own (the renderer)."""
         self.asset = asset
-        self._forward = kernels_cpu.forward if parallel else kernels_cpu.forward_serial
-        self._lock = _PARALLEL if parallel else None
+        self.parallel = parallel
         cfg = asset.config
         self.cfg = cfg
         # Every layer's (out, in) matrix and its transpose (the adjoint's), one after the other;
@@ -98,14 +108,19 @@ class Evaluator:
         u, tn, (tab, scale, off) = self._inputs(u, time)
         out = np.empty(u.shape[0], dtype=np.float32)
         grad = np.empty((u.shape[0] if with_grad else 0, 3), dtype=np.float32)
-        if u.shape[0]:
-            args = (u, tn, self.cfg.fourier_features, self.res, tab, scale, off, self.w, self.wt, self.b,
-                    self.layout, self.act, out, grad, with_grad)
-            if self._lock is None:
-                self._forward(*args)
-            else:
-                with self._lock:
-                    self._forward(*args)
+        n = u.shape[0]
+
+        def run(a: int, b: int) -> None:
+            kernels_cpu.forward(u[a:b], tn, self.cfg.fourier_features, self.res, tab, scale, off, self.w, self.wt,
+                                self.b, self.layout, self.act, out[a:b], grad[a:b] if with_grad else grad,
+                                with_grad)
+
+        if not self.parallel or n <= PIECE:
+            if n:
+                run(0, n)
+        else:
+            for f in [_threads().submit(run, a, min(a + PIECE, n)) for a in range(0, n, PIECE)]:
+                f.result()
         return out, grad
 
     def sample_raw(self, u: np.ndarray, time: float | None = None) -> np.ndarray:

@@ -5,13 +5,14 @@ latent interpolation write a (width, T) tile, each layer multiplies it by its we
 outputs at a time (`simd.dense4`: each input row loaded once for four, the accumulators in
 registers) and applies its activation in place, so hidden states never leave the cache and
 nothing is allocated per layer. numba's own `np.dot` would need SciPy, which Blender's Python
-lacks; these loops need nothing but numba. Tiles are split across the cores; sin/cos use a
-branch-free polynomial (|error| < 1e-6) that vectorises.
+lacks; these loops need nothing but numba. The kernel runs on its caller's thread without the
+GIL (core/evaluator.py spreads calls over the cores); sin/cos use a branch-free polynomial
+(|error| < 1e-6) that vectorises.
 """
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from .simd import BLOCK, T, corner_dots16, corners16, dense1, dense4
 
@@ -209,21 +210,21 @@ def _input_gradient(u, s, t, g, h0, m, res, tab, tscale, grad, gz, rows, dots):
     grad[s, 0], grad[s, 1], grad[s, 2] = d0, d1, d2
 
 
-@njit(parallel=True, fastmath=True, cache=True)
+@njit(fastmath=True, cache=True, nogil=True)
 def encode(u, tn, m, res, tab, tscale, toff, h):
     """The network input of every sample into h (N, width): the first stage of `forward` alone."""
     n = u.shape[0]
     width = h.shape[1]
-    for tile in prange((n + T - 1) // T):
-        x = np.empty((width, T), np.float32)
+    x = np.empty((width, T), np.float32)
+    for tile in range((n + T - 1) // T):
         _encode_tile(u, tile * T, n, tn, m, res, tab, tscale, toff, x)
         for t in range(min(T, n - tile * T)):
             for i in range(width):
                 h[tile * T + t, i] = x[i, t]
 
 
-@njit(inline="always", fastmath=True)
-def _forward(u, tn, m, res, tab, tscale, toff, w, wt, b, layout, act, out, grad, with_grad):
+@njit(fastmath=True, cache=True, nogil=True)
+def forward(u, tn, m, res, tab, tscale, toff, w, wt, b, layout, act, out, grad, with_grad):
     """The whole network for every sample, fused per tile of T samples: encode, the layers with
     their activations (hidden states in two small tile buffers, never in memory per layer), the
     output; with_grad adds the adjoint: the backward pass through the transposed layers and the
@@ -231,6 +232,11 @@ def _forward(u, tn, m, res, tab, tscale, toff, w, wt, b, layout, act, out, grad,
 
     w / wt: every layer's (out, in) / (in, out) matrix row-major, one after the other;
     layout (L, 4): out, in, offset into w and wt, offset into b. out: (N,) unclamped outputs.
+
+    It runs on the calling thread without the GIL: callers spread work over the cores with
+    threads of their own (the evaluator's pool, the renderer's tile workers). One serial kernel
+    rather than a numba-parallel one compiles in half the time, and numba's parallel kernels
+    must not be entered from two threads at once.
     """
     n = u.shape[0]
     nl = layout.shape[0]
@@ -238,58 +244,41 @@ def _forward(u, tn, m, res, tab, tscale, toff, w, wt, b, layout, act, out, grad,
     for li in range(nl):
         width = max(width, layout[li, 0], layout[li, 1])
     ntiles = (n + T - 1) // T
-    nchunks = min(ntiles, 256)  # tiles split statically across the threads; buffers per chunk
-    per = (ntiles + nchunks - 1) // nchunks
-    for c in prange(nchunks):
-        x = np.empty((width, T), np.float32)
-        y = np.empty((width, T), np.float32)
-        h0 = np.empty((width, T), np.float32)
-        pre = np.empty((max(nl - 1, 1), width, T), np.float32)
-        gz, rows, dots = np.empty(max(tab.shape[1], 1), np.float32), np.empty(8, np.int64), np.empty(8, np.float32)
-        for tile in range(c * per, min((c + 1) * per, ntiles)):
-            s0 = tile * T
-            _encode_tile(u, s0, n, tn, m, res, tab, tscale, toff, x)
-            if with_grad:
-                h0[:, :] = x
-            for li in range(nl):
-                nout, nin, woff, boff = layout[li, 0], layout[li, 1], layout[li, 2], layout[li, 3]
-                _matmul(w, woff, nout, nin, x, y)
-                if li < nl - 1:
-                    _bias_act(y, b, boff, nout, act, pre[li], with_grad)
-                else:
-                    for t in range(T):
-                        y[0, t] += b[boff]
-                x, y = y, x
-            for t in range(T):
-                if s0 + t < n:
-                    out[s0 + t] = x[0, t]
-            if not with_grad:
-                continue
-            # d out / d h of the last hidden layer is the output row; then back through the layers.
-            last = nl - 1
-            for i in range(layout[last, 1]):
-                wv = w[layout[last, 2] + i]
+    x = np.empty((width, T), np.float32)
+    y = np.empty((width, T), np.float32)
+    h0 = np.empty((width, T), np.float32)
+    pre = np.empty((max(nl - 1, 1), width, T), np.float32)
+    gz, rows, dots = np.empty(max(tab.shape[1], 1), np.float32), np.empty(8, np.int64), np.empty(8, np.float32)
+    for tile in range(ntiles):
+        s0 = tile * T
+        _encode_tile(u, s0, n, tn, m, res, tab, tscale, toff, x)
+        if with_grad:
+            h0[:, :] = x
+        for li in range(nl):
+            nout, nin, woff, boff = layout[li, 0], layout[li, 1], layout[li, 2], layout[li, 3]
+            _matmul(w, woff, nout, nin, x, y)
+            if li < nl - 1:
+                _bias_act(y, b, boff, nout, act, pre[li], with_grad)
+            else:
                 for t in range(T):
-                    x[i, t] = wv
-            for li in range(nl - 2, -1, -1):
-                nout, nin, woff = layout[li, 0], layout[li, 1], layout[li, 2]
-                _times_act_grad(x, pre[li], nout, act)
-                _matmul(wt, woff, nin, nout, x, y)
-                x, y = y, x
+                    y[0, t] += b[boff]
+            x, y = y, x
+        for t in range(T):
+            if s0 + t < n:
+                out[s0 + t] = x[0, t]
+        if not with_grad:
+            continue
+        # d out / d h of the last hidden layer is the output row; then back through the layers.
+        last = nl - 1
+        for i in range(layout[last, 1]):
+            wv = w[layout[last, 2] + i]
             for t in range(T):
-                if s0 + t < n:
-                    _input_gradient(u, s0 + t, t, x, h0, m, res, tab, tscale, grad, gz, rows, dots)
-
-
-@njit(parallel=True, fastmath=True, cache=True)
-def forward(u, tn, m, res, tab, tscale, toff, w, wt, b, layout, act, out, grad, with_grad):
-    """`_forward` with its tiles across every core (decode, point sampling)."""
-    _forward(u, tn, m, res, tab, tscale, toff, w, wt, b, layout, act, out, grad, with_grad)
-
-
-@njit(fastmath=True, cache=True, nogil=True)
-def forward_serial(u, tn, m, res, tab, tscale, toff, w, wt, b, layout, act, out, grad, with_grad):
-    """`_forward` on the calling thread, without the GIL: for callers that run their own
-    threads (the renderer's tile workers), since a parallel kernel must not be entered from two
-    threads at once."""
-    _forward(u, tn, m, res, tab, tscale, toff, w, wt, b, layout, act, out, grad, with_grad)
+                x[i, t] = wv
+        for li in range(nl - 2, -1, -1):
+            nout, nin, woff = layout[li, 0], layout[li, 1], layout[li, 2]
+            _times_act_grad(x, pre[li], nout, act)
+            _matmul(wt, woff, nin, nout, x, y)
+            x, y = y, x
+        for t in range(T):
+            if s0 + t < n:
+                _input_gradient(u, s0 + t, t, x, h0, m, res, tab, tscale, grad, gz, rows, dots)
