@@ -19,8 +19,8 @@ def _modules():
 def register() -> None:
     import bpy
 
-    from . import (compat, final_render, frames, gpu_render, jobs, ops_files, ops_import, overlay, properties, storage,
-                   training_input)
+    from . import (compat, final_render, frames, gpu_render, handlers, jobs, ops_files, ops_import, overlay, properties,
+                   storage, training_input)
     from .package import user_dir
 
     compat.expose_bundled_modules()  # OpenVDB for .vdb reading and writing (Blender 4.5+)
@@ -31,8 +31,7 @@ def register() -> None:
             _registered.append(cls)
     properties.register_properties()
     storage.register_handlers()
-    frames.register_handlers()
-    final_render.register_handlers()
+    handlers.connect(frames.HANDLERS + final_render.HANDLERS)
     jobs.register()
     gpu_render.register_backend()
     overlay.register_overlay()
@@ -43,8 +42,8 @@ def register() -> None:
 def unregister() -> None:
     import bpy
 
-    from . import (final_render, frames, gpu_render, jobs, ops_files, ops_import, overlay, properties, renderers, storage,
-                   training_python)
+    from . import (final_render, frames, gpu_render, handlers, jobs, ops_files, ops_import, overlay, properties, renderers,
+                   storage, training_python)
 
     bpy.types.TOPBAR_MT_file_external_data.remove(ops_files.menu_external_data)
     bpy.types.TOPBAR_MT_file_import.remove(ops_import.menu_import)
@@ -52,8 +51,7 @@ def unregister() -> None:
     overlay.unregister_overlay()
     renderers.clear()
     gpu_render.unregister_backend()
-    final_render.unregister_handlers()
-    frames.unregister_handlers()
+    handlers.disconnect(frames.HANDLERS + final_render.HANDLERS)
     storage.unregister_handlers()
     properties.unregister_properties()
     training_python.forget()

@@ -286,16 +286,5 @@ def on_render_end(scene, *_args) -> None:
     _on_main_thread(lambda: finish(scene))
 
 
-HANDLERS = (("render_init", on_render_init), ("render_pre", on_render_pre), ("render_complete", on_render_end), ("render_cancel", on_render_end))
-
-
-def register_handlers() -> None:
-    for name, fn in HANDLERS:
-        if fn not in getattr(bpy.app.handlers, name):
-            getattr(bpy.app.handlers, name).append(fn)
-
-
-def unregister_handlers() -> None:
-    for name, fn in HANDLERS:
-        if fn in getattr(bpy.app.handlers, name):
-            getattr(bpy.app.handlers, name).remove(fn)
+HANDLERS = (("render_init", on_render_init), ("render_pre", on_render_pre), ("render_complete", on_render_end),
+            ("render_cancel", on_render_end))

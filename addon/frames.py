@@ -96,15 +96,3 @@ def on_frame_change(scene, *_args) -> None:
 
 
 HANDLERS = (("frame_change_post", on_frame_change), ("depsgraph_update_post", on_depsgraph_update))
-
-
-def register_handlers() -> None:
-    for name, fn in HANDLERS:
-        if fn not in getattr(bpy.app.handlers, name):
-            getattr(bpy.app.handlers, name).append(fn)
-
-
-def unregister_handlers() -> None:
-    for name, fn in HANDLERS:
-        if fn in getattr(bpy.app.handlers, name):
-            getattr(bpy.app.handlers, name).remove(fn)

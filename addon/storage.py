@@ -369,15 +369,15 @@ def _handlers():
 
 
 def register_handlers() -> None:
-    for name, fn in _handlers():
-        if fn not in getattr(bpy.app.handlers, name):
-            getattr(bpy.app.handlers, name).append(fn)
+    from .handlers import connect
+
+    connect(_handlers())
 
 
 def unregister_handlers() -> None:
-    for name, fn in _handlers():
-        if fn in getattr(bpy.app.handlers, name):
-            getattr(bpy.app.handlers, name).remove(fn)
+    from .handlers import disconnect
+
+    disconnect(_handlers())
     _cache.clear()
 
 

@@ -6,6 +6,8 @@ stores its accumulator (measured: 45 GFLOP/s on one core of the AVX-512 CI machi
 for this kernel, whose accumulators are SSA vectors that live in registers for the whole
 reduction). LLVM still picks the instructions (AVX-512, AVX2, NEON), so this is as portable as
 any numba code; numba's own `np.dot` would need SciPy, which Blender's Python lacks.
+numba's on-disk cache of `kernels_cpu.forward` keys on kernels_cpu.py alone: after editing this
+file, touch that one (or clear core/__pycache__) so the kernel is compiled again.
 """
 from __future__ import annotations
 
@@ -97,6 +99,18 @@ guarantees o + 4 <= rows of y, nin <= rows of x and the weights' extent."""
 dense1 = _dense(1)  # one row: the output layer, and what is left of a layer after blocks of 4
 
 
+def _corner_features(builder, tdata, rdata, k: int, nfeat, f0, quantised: bool):
+    """Features f0 .. f0 + 16 of corner k's texel (rows[k]) as a float vector: uint8 widened, or
+    float32 loaded as it is."""
+    f32, i64, i8 = ir.FloatType(), ir.IntType(64), ir.IntType(8)
+    vec = ir.VectorType(f32, 16)
+    row = builder.load(builder.gep(rdata, [ir.Constant(i64, k)]))
+    ptr = builder.gep(tdata, [builder.add(builder.mul(row, nfeat), f0)])
+    if quantised:
+        return builder.uitofp(builder.load(builder.bitcast(ptr, ir.VectorType(i8, 16).as_pointer()), align=1), vec)
+    return builder.load(builder.bitcast(ptr, vec.as_pointer()), align=4)
+
+
 @intrinsic
 def corners16(typingctx, tab, rows, weights, f0, z):
     """z[f0:f0 + 16] = sum_k weights[k] * tab[rows[k], f0:f0 + 16] over the 8 corners of a cell:
@@ -113,7 +127,7 @@ def corners16(typingctx, tab, rows, weights, f0, z):
     def codegen(context, builder, signature, args):
         tab_v, rows_v, weights_v, f0_v, z_v = args
         f32, i64, i32, i8 = ir.FloatType(), ir.IntType(64), ir.IntType(32), ir.IntType(8)
-        vec, bytes16 = ir.VectorType(f32, 16), ir.VectorType(i8, 16)
+        vec = ir.VectorType(f32, 16)
         fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec, vec, vec]), "llvm.fma.v16f32")
         tab_a = context.make_array(signature.args[0])(context, builder, tab_v)
         nfeat = builder.extract_value(tab_a.shape, 1)
@@ -125,12 +139,7 @@ def corners16(typingctx, tab, rows, weights, f0, z):
         splat = ir.Constant(ir.VectorType(i32, 16), [0] * 16)
         acc = ir.Constant(vec, [0.0] * 16)
         for k in range(8):
-            row = builder.load(builder.gep(rdata, [ir.Constant(i64, k)]))
-            ptr = builder.gep(tdata, [builder.add(builder.mul(row, nfeat), f0_v)])
-            if quantised:
-                qf = builder.uitofp(builder.load(builder.bitcast(ptr, bytes16.as_pointer()), align=1), vec)
-            else:
-                qf = builder.load(builder.bitcast(ptr, vec.as_pointer()), align=4)
+            qf = _corner_features(builder, tdata, rdata, k, nfeat, f0_v, quantised)
             wk = builder.load(builder.gep(wdata, [ir.Constant(i64, k)]))
             wb = builder.insert_element(ir.Constant(vec, ir.Undefined), wk, ir.Constant(i32, 0))
             wb = builder.shuffle_vector(wb, ir.Constant(vec, ir.Undefined), splat)
@@ -156,7 +165,7 @@ def corner_dots16(typingctx, tab, rows, g, f0, dots):
     def codegen(context, builder, signature, args):
         tab_v, rows_v, g_v, f0_v, dots_v = args
         f32, i64, i8 = ir.FloatType(), ir.IntType(64), ir.IntType(8)
-        vec, bytes16 = ir.VectorType(f32, 16), ir.VectorType(i8, 16)
+        vec = ir.VectorType(f32, 16)
         reduce = cgutils.get_or_insert_function(builder.module, ir.FunctionType(f32, [f32, vec]),
                                                 "llvm.vector.reduce.fadd.v16f32")
         tab_a = context.make_array(signature.args[0])(context, builder, tab_v)
@@ -168,12 +177,7 @@ def corner_dots16(typingctx, tab, rows, g, f0, dots):
         ddata = builder.bitcast(context.make_array(signature.args[4])(context, builder, dots_v).data, f32.as_pointer())
         gv = builder.load(builder.bitcast(builder.gep(gdata, [f0_v]), vec.as_pointer()), align=4)
         for k in range(8):
-            row = builder.load(builder.gep(rdata, [ir.Constant(i64, k)]))
-            ptr = builder.gep(tdata, [builder.add(builder.mul(row, nfeat), f0_v)])
-            if quantised:
-                qf = builder.uitofp(builder.load(builder.bitcast(ptr, bytes16.as_pointer()), align=1), vec)
-            else:
-                qf = builder.load(builder.bitcast(ptr, vec.as_pointer()), align=4)
+            qf = _corner_features(builder, tdata, rdata, k, nfeat, f0_v, quantised)
             prod = builder.fmul(gv, qf, flags=("fast",))
             slot = builder.gep(ddata, [ir.Constant(i64, k)])
             total = builder.call(reduce, [builder.load(slot), prod], fastmath=("fast",))

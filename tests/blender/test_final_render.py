@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from support.blender import MODULE, REPO, bpy, core_module, data_file, require_openvdb
+from support.blender import MODULE, REPO, bpy, core_module, data_file, emitter, require_openvdb
 from support.requirements import require_module
 
 pytestmark = pytest.mark.blender
@@ -133,24 +133,6 @@ def test_an_animation_shows_every_frame_of_the_sequence(blank, plume, tmp_path):
     assert not any(key[0] == "final" for key in addon_module("renderers")._renderers)  # memory freed
 
 
-def emitter(name, corners, color):
-    """An opaque emitting quad (exact colour in Cycles and EEVEE)."""
-    mesh = bpy.data.meshes.new(name)
-    mesh.from_pydata(corners, [], [(0, 1, 2, 3)])
-    material = addon_module("compat").node_material(name)
-    nodes = material.node_tree.nodes
-    for node in list(nodes):
-        nodes.remove(node)
-    emission = nodes.new("ShaderNodeEmission")
-    emission.inputs["Color"].default_value = (*color, 1.0)
-    output = nodes.new("ShaderNodeOutputMaterial")
-    material.node_tree.links.new(emission.outputs[0], output.inputs["Surface"])
-    mesh.materials.append(material)
-    obj = bpy.data.objects.new(name, mesh)
-    bpy.context.scene.collection.objects.link(obj)
-    return obj
-
-
 @pytest.mark.parametrize("engine", ["CYCLES", "EEVEE"])
 def test_meshes_in_front_hide_the_volume_and_behind_show_through(blank, fuel_asset, tmp_path, engine):
     from mathutils import Vector
@@ -214,13 +196,14 @@ def test_a_farm_node_renders_frame_n_from_the_saved_file(blank, plume, tmp_path)
     assert volume_psnr(want, rendered(out)) >= 35.0
 
 
-def test_border_and_crop_render_their_part(blank, fuel_asset, tmp_path):
-    assert bpy.ops.neuvol.import_volume(filepath=str(fuel_asset)) == {"FINISHED"}
-    obj = blank.active_object
-    obj.neuvol.density_scale = 3.0
-    scene = blank.scene
+def fuel_in_front_of_a_camera(context, fuel_asset):
+    """The fuel asset (density x3) where its box maps, a camera looking at it along +y, Cycles."""
     from mathutils import Vector
 
+    assert bpy.ops.neuvol.import_volume(filepath=str(fuel_asset)) == {"FINISHED"}
+    obj = context.active_object
+    obj.neuvol.density_scale = 3.0
+    scene = context.scene
     cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
     scene.collection.objects.link(cam)
     scene.camera = cam
@@ -228,6 +211,11 @@ def test_border_and_crop_render_their_part(blank, fuel_asset, tmp_path):
     cam.location = target + Vector((0.0, -6.0 * max(obj.scale), 0.0))
     cam.rotation_euler = (target - cam.location).to_track_quat("-Z", "Y").to_euler()
     cycles(scene)
+    return obj, scene
+
+
+def test_border_and_crop_render_their_part(blank, fuel_asset, tmp_path):
+    obj, scene = fuel_in_front_of_a_camera(blank, fuel_asset)
     scene.render.resolution_percentage = 50
     scene.render.resolution_x, scene.render.resolution_y = 2 * W, 2 * H
     scene.render.filepath = str(tmp_path / "full.exr")
@@ -252,19 +240,7 @@ def test_border_and_crop_render_their_part(blank, fuel_asset, tmp_path):
 
 
 def test_only_what_the_view_layer_renders_is_composited(blank, fuel_asset, tmp_path):
-    assert bpy.ops.neuvol.import_volume(filepath=str(fuel_asset)) == {"FINISHED"}
-    obj = blank.active_object
-    obj.neuvol.density_scale = 3.0
-    from mathutils import Vector
-
-    scene = blank.scene
-    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-    scene.collection.objects.link(cam)
-    scene.camera = cam
-    target = Vector(obj.matrix_world.translation)
-    cam.location = target + Vector((0.0, -6.0 * max(obj.scale), 0.0))
-    cam.rotation_euler = (target - cam.location).to_track_quat("-Z", "Y").to_euler()
-    cycles(scene)
+    obj, scene = fuel_in_front_of_a_camera(blank, fuel_asset)
     final_render = addon_module("final_render")
     layer = scene.view_layers[0]
     assert final_render.renders_in(obj, layer)

@@ -148,24 +148,6 @@ def test_operators_report_user_errors(blank, fuel_asset, tmp_path):
         bpy.ops.neuvol.render()
 
 
-def emission_backdrop(context, color):
-    """A large emitting quad behind the origin: a constant, noise-free Cycles background."""
-    mesh = bpy.data.meshes.new("Backdrop")
-    mesh.from_pydata([(-50, 4, -50), (50, 4, -50), (50, 4, 50), (-50, 4, 50)], [], [(0, 1, 2, 3)])
-    material = importlib.import_module(f"{MODULE}.addon.compat").node_material("Backdrop")
-    nodes = material.node_tree.nodes
-    for node in list(nodes):
-        nodes.remove(node)
-    emission = nodes.new("ShaderNodeEmission")
-    emission.inputs["Color"].default_value = (*color, 1.0)
-    output = nodes.new("ShaderNodeOutputMaterial")
-    material.node_tree.links.new(emission.outputs[0], output.inputs["Surface"])
-    mesh.materials.append(material)
-    obj = bpy.data.objects.new("Backdrop", mesh)
-    context.scene.collection.objects.link(obj)
-    return obj
-
-
 def test_render_neural_volume_stores_the_image_and_reuses_it(blank, fuel_asset):
     obj = import_asset(fuel_asset)
     obj.scale = (1.0, 0.6, 0.5)

@@ -50,3 +50,21 @@ def require_openvdb() -> None:
     if not ok and bpy.app.version[:2] == (4, 2):
         pytest.skip("the PyPI bpy 4.2 wheel has no OpenVDB module (docs/blender.md, Blender versions)")
     require(ok, why)
+
+
+def emitter(name: str, corners, color):
+    """An opaque emitting quad in the current scene: an exact colour in Cycles and EEVEE."""
+    material = importlib.import_module(f"{MODULE}.addon.compat").node_material(name)
+    nodes = material.node_tree.nodes
+    for node in list(nodes):
+        nodes.remove(node)
+    emission = nodes.new("ShaderNodeEmission")
+    emission.inputs["Color"].default_value = (*color, 1.0)
+    output = nodes.new("ShaderNodeOutputMaterial")
+    material.node_tree.links.new(emission.outputs[0], output.inputs["Surface"])
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata(corners, [], [(0, 1, 2, 3)])
+    mesh.materials.append(material)
+    obj = bpy.data.objects.new(name, mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
