@@ -5,7 +5,8 @@ An input containing a frame slot (`smoke_####.vdb`, `smoke_%04d.vdb`) or naming 
 sequence; times (`--time`, `--frames`) are the source's own frame numbers.
 
 User mistakes (NeuvolError) print one line `neuvol: error: ...` and exit 2 without a traceback;
-nothing is written unless the whole command succeeded.
+nothing is written unless the whole command succeeded, except that an output pattern
+(`decode`/`render -o out_####.ext`) gets each frame on its own (`run_frames`), so a rerun resumes.
 """
 from __future__ import annotations
 
@@ -237,9 +238,7 @@ def cmd_info(args) -> int:
 def _decode_outputs(args, asset, out: Path) -> list[tuple[Path, float | None]]:
     """(file, time) to write: one volume, one at --time, or one per frame of --frames or of the
     asset's source frames when the output is a frame pattern."""
-    from .sequence_io import is_sequence, parse_frames, parse_pattern
-
-    pattern = is_sequence(out) and not out.is_dir()
+    pattern = is_frame_pattern(out)
     if args.time is not None and args.frames is not None:
         raise NeuvolError("give either --time or --frames, not both")
     if args.time is not None:
@@ -252,19 +251,76 @@ def _decode_outputs(args, asset, out: Path) -> list[tuple[Path, float | None]]:
             raise NeuvolError(f"{args.asset}: a sequence asset needs --time T, or an output pattern like "
                               f"out_####.vdb (optionally with --frames A-B)")
         return [(out, None)]
-    if not pattern:
-        raise NeuvolError(f"{out}: --frames needs an output pattern like out_####.vdb")
-    if args.frames is not None:
-        frames = parse_frames(args.frames)
+    return frame_outputs(asset, args.asset, out, args.frames)
+
+
+def is_frame_pattern(out: Path) -> bool:
+    """An output name with a frame slot (out_####.exr, out_%04d.vdb): one file per frame."""
+    from .sequence_io import is_sequence
+
+    return is_sequence(out) and not Path(out).is_dir()
+
+
+def frame_outputs(asset, source: str, out: Path, frames: str | None) -> list[tuple[Path, float]]:
+    """(file, time) per frame of a frame-pattern output, for `decode` and `render`: the frames of
+    --frames, or every source frame of the asset. Refuses an output without a frame slot, a
+    single-volume asset and frames outside the asset's keyframes, before anything is written."""
+    from .sequence_io import parse_frames, parse_pattern
+
+    out = Path(out)
+    if not is_frame_pattern(out):
+        raise NeuvolError(f"{out}: --frames needs an output pattern like {out.stem}_####{out.suffix}")
+    if len(asset.keyframes) == 1:
+        what = "--frames" if frames is not None else "a frame pattern"
+        raise NeuvolError(f"{source}: {what} needs a sequence asset; this asset holds a single volume")
+    if frames is not None:
+        numbers = parse_frames(frames)
     else:
-        if len(asset.keyframes) == 1:
-            raise NeuvolError(f"{out}: a frame pattern needs a sequence asset; this asset holds a single volume")
         seq = asset.header.get("sequence") or {}
-        frames = seq.get("frames") or list(range(int(asset.keyframes[0]), int(asset.keyframes[-1]) + 1))
-    for n in frames:
-        _check_time(asset, float(n), "--frames" if len(asset.keyframes) == 1 else "frame")
+        numbers = seq.get("frames") or list(range(int(asset.keyframes[0]), int(asset.keyframes[-1]) + 1))
+    for n in numbers:
+        _check_time(asset, float(n), "frame", f"{source}: ")
     p = parse_pattern(out)
-    return [(p.path(n), float(n)) for n in frames]
+    return [(p.path(n), float(n)) for n in numbers]
+
+
+def run_frames(args, outputs: list[tuple[Path, float]], problem, make, made: str) -> dict:
+    """Write each (file, time) of a frame-pattern output on its own, so a farm can split a range
+    over tasks and a rerun resumes: a file that is already whole (`problem(path)` is None) is
+    skipped unless --overwrite; any other is written by `make(path, time)` (atomically: a killed
+    task never leaves a partial frame under its name). Prints a line per frame as it goes (not
+    with --json) and returns the record: per frame its status (`made` or "skipped") and counts."""
+    import time as clock
+
+    frames = []
+    for path, t in outputs:
+        entry = {"frame": int(t), "file": str(path)}
+        why = "missing" if not path.exists() else ("overwritten" if args.overwrite else problem(path))
+        if why is None:
+            entry["status"] = "skipped"
+            line = f"{path}: skipped (already done)"
+        else:
+            start = clock.perf_counter()
+            make(path, t)
+            entry.update(status=made, seconds=round(clock.perf_counter() - start, 4))
+            if why != "missing":
+                entry["replaced"] = why
+            note = "" if why == "missing" else " (overwritten)" if why == "overwritten" else f" (replaced: {why})"
+            line = f"{path}: {made} in {entry['seconds']:.2f} s{note}"
+        frames.append(entry)
+        if not args.json:
+            print(line, flush=True)
+    return {"frames": frames, made: sum(f["status"] == made for f in frames),
+            "skipped": sum(f["status"] == "skipped" for f in frames)}
+
+
+def frames_summary(out: Path, record: dict, made: str) -> str:
+    """The last line of a frame-pattern command."""
+    from .sequence_io import format_frames
+
+    numbers = [f["frame"] for f in record["frames"]]
+    return (f"{out}: {len(numbers)} frame{'s' * (len(numbers) != 1)} ({format_frames(numbers)}): "
+            f"{record[made]} {made}, {record['skipped']} skipped (already done)")
 
 
 def _sampler(asset, device: str):
@@ -283,14 +339,30 @@ def cmd_decode(args) -> int:
     out = Path(args.output)
     outputs = _decode_outputs(args, asset, out)
     dtype = args.dtype or ("float32" if out.suffix.lower() == ".vdb" else asset.header.get("source", {}).get("dtype", "float32"))
-    write_decoded(asset, outputs, dims, dtype=dtype, sampler=_sampler(asset, args.device))
     record = {"output": str(out), "dims": list(dims), "dtype": dtype}
-    if len(outputs) > 1 or outputs[0][1] is not None:
-        record["files"] = [str(p) for p, _ in outputs]
-        record["times"] = [t for _, t in outputs]
-    what = f"{len(outputs)} frames " if len(outputs) > 1 else ""
-    at = f" at time {outputs[0][1]:g}" if len(outputs) == 1 and outputs[0][1] is not None else ""
-    _print(args, record, f"{out}: {what}{dims[0]}x{dims[1]}x{dims[2]} {dtype}{at}")
+    if is_frame_pattern(out):  # frame by frame, resumable (a farm task's share of the frames)
+        from .decode_io import box_index_to_world, check_outputs, decoded_file_problem
+
+        check_outputs([p for p, _ in outputs])
+        to_world = box_index_to_world(asset, dims)
+        sampler = None  # built once, at the first frame to write (none when every frame is done)
+
+        def make(path: Path, time: float) -> None:
+            nonlocal sampler
+            if sampler is None:
+                sampler = _sampler(asset, args.device)
+            write_decoded(asset, [(path, time)], dims, dtype=dtype, sampler=sampler)
+
+        done = run_frames(args, outputs, lambda p: decoded_file_problem(p, dims, dtype, to_world), make, "decoded")
+        record.update(files=[str(p) for p, _ in outputs], times=[t for _, t in outputs], **done)
+        _print(args, record, frames_summary(out, done, "decoded") + f", {dims[0]}x{dims[1]}x{dims[2]} {dtype}")
+        return 0
+    write_decoded(asset, outputs, dims, dtype=dtype, sampler=_sampler(asset, args.device))
+    if outputs[0][1] is not None:
+        record["files"] = [str(out)]
+        record["times"] = [outputs[0][1]]
+    at = f" at time {outputs[0][1]:g}" if outputs[0][1] is not None else ""
+    _print(args, record, f"{out}: {dims[0]}x{dims[1]}x{dims[2]} {dtype}{at}")
     return 0
 
 
@@ -422,7 +494,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--dtype", choices=DTYPE_CHOICES, help="default: the source dtype (float32 for .vdb)")
     d.add_argument("--time", type=float, help="sequence assets: source frame number, fractions in between")
     d.add_argument("--frames", metavar="A-B[:STEP]",
-                   help="sequence assets: frames to write to an output pattern like out_####.vdb (default: all)")
+                   help="sequence assets: frames to write to an output pattern like out_####.vdb (default: all); "
+                        "frames already written whole are skipped")
+    d.add_argument("--overwrite", action="store_true",
+                   help="with a frame pattern: write every frame, even those already done")
     d.add_argument("--device", choices=devices(), default="auto", help=DEVICE_HELP)
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_decode)

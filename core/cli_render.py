@@ -115,6 +115,12 @@ def add_commands(subparsers) -> None:
     p.add_argument("--camera", default="orbit", help="'orbit' or a JSON file with view/projection matrices")
     p.add_argument("--yaw", type=float, default=30.0, help="orbit azimuth in degrees")
     p.add_argument("--device", choices=devices(), default="auto", help=DEVICE_HELP)
+    p.add_argument("--frames", metavar="A-B[:STEP]",
+                   help="sequence assets: render each frame (0-199, 0-58:2, 3,5,7-9) to an output pattern "
+                        "like out_####.exr (a pattern alone: every source frame); frames already written "
+                        "whole are skipped")
+    p.add_argument("--overwrite", action="store_true",
+                   help="with a frame pattern: render every frame, even those already done")
     _add_render_options(p)
     p.set_defaults(func=cmd_render)
 
@@ -147,17 +153,24 @@ def _check_size(args) -> None:
         raise NeuvolError(f"image size must be at least 1x1, got {args.width}x{args.height}")
 
 
+def _camera(args, box: np.ndarray) -> Camera:
+    if args.camera == "orbit":
+        return orbit_camera(args, box, args.yaw)
+    return camera_from_file(args.camera, args.width, args.height)
+
+
 def cmd_render(args) -> int:
+    from .cli import is_frame_pattern
+
     _check_size(args)
     out = Path(args.output)
     if out.suffix.lower() not in (".exr", ".png"):
         raise NeuvolError(f"{out}: output must end in .exr or .png")
+    if args.frames is not None or is_frame_pattern(out):
+        return _render_frames(args, out)
     tf = resolve_tf(args.tf)
     field, box = load_field(args.input, args.time)
-    if args.camera == "orbit":
-        camera = orbit_camera(args, box, args.yaw)
-    else:
-        camera = camera_from_file(args.camera, args.width, args.height)
+    camera = _camera(args, box)
     draw, backend = renderer_for(field, args.device)
     result = draw(field, camera, tf, settings_from(args), box)
     save_image(out, result.rgba, result.depth)
@@ -170,6 +183,42 @@ def cmd_render(args) -> int:
     else:
         print(f"{out}: {camera.width}x{camera.height} in {result.seconds:.2f} s "
               f"({report['samples_per_second'] / 1e6:.2f} M samples/s)")
+    return 0
+
+
+def _render_frames(args, out: Path) -> int:
+    """One image per source frame (time = the frame number, as --time), each on its own and
+    resumable (core/cli.run_frames): the asset, camera and renderer are set up once, and only the
+    field's time changes from frame to frame."""
+    from .cli import frame_outputs, frames_summary, run_frames
+    from .image_io import image_problem
+
+    what = "--frames" if args.frames is not None else "a frame pattern"
+    if args.time is not None:
+        raise NeuvolError("give either --time or --frames, not both" if args.frames is not None else
+                          f"{out}: --time renders one image; give a file name without a frame slot")
+    if Path(args.input).suffix.lower() != ".nvol":
+        raise NeuvolError(f"{args.input}: {what} needs a sequence asset (.nvol), not a volume file")
+    tf = resolve_tf(args.tf)
+    field, box = load_field(args.input)
+    outputs = frame_outputs(field.asset, args.input, out, args.frames)
+    if not outputs[0][0].parent.is_dir():
+        raise NeuvolError(f"{out}: directory {outputs[0][0].parent} does not exist")
+    camera = _camera(args, box)
+    settings = settings_from(args)
+    draw, backend = renderer_for(field, args.device)
+
+    def make(path: Path, time: float) -> None:
+        field.time = time
+        result = draw(field, camera, tf, settings, box)
+        save_image(path, result.rgba, result.depth)
+
+    done = run_frames(args, outputs, lambda p: image_problem(p, camera.width, camera.height), make, "rendered")
+    record = {"output": str(out), "backend": backend, "width": camera.width, "height": camera.height, **done}
+    if args.json:
+        print(json.dumps(record))
+    else:
+        print(frames_summary(out, done, "rendered") + f", {camera.width}x{camera.height}")
     return 0
 
 

@@ -3,7 +3,9 @@
 `neuvol decode` and Blender's "Decode to Volume" both write through `write_decoded`. A set of
 frames is written all or nothing: each frame goes to a staging folder beside its target, and the
 files are moved into place only after every frame decoded, so a failure half-way (a full disk,
-Ctrl-C) leaves earlier files as they were instead of a sequence mixing two decodes.
+Ctrl-C) leaves earlier files as they were instead of a sequence mixing two decodes. A farm's
+frame-by-frame decode (`neuvol decode --frames`) calls it once per frame instead, and
+`decoded_file_problem` tells which frames a rerun can skip.
 """
 from __future__ import annotations
 
@@ -46,13 +48,7 @@ def write_decoded(asset: Asset, outputs: list[tuple[Path, float | None]], dims: 
     """
     dims = tuple(int(d) for d in (dims or asset.dims))
     outputs = [(Path(path), time) for path, time in outputs]
-    for path, _ in outputs:
-        if path.suffix.lower() not in EXTENSIONS:
-            raise NeuvolError(f"{path}: unknown volume file extension '{path.suffix}' (known: {', '.join(EXTENSIONS)})")
-        if not path.parent.is_dir():
-            raise NeuvolError(f"{path}: directory {path.parent} does not exist")
-        if path.is_dir():
-            raise NeuvolError(f"{path}: is a directory, not a volume file")
+    check_outputs([path for path, _ in outputs])
     to_world = box_index_to_world(asset, dims) if index_to_world is None else np.asarray(index_to_world)
     staging: dict[Path, Path] = {}
     staged: list[tuple[Path, Path]] = []
@@ -80,6 +76,50 @@ def write_decoded(asset: Asset, outputs: list[tuple[Path, float | None]], dims: 
     finally:
         for folder in staging.values():
             shutil.rmtree(folder, ignore_errors=True)
+
+
+def check_outputs(paths: list[Path]) -> None:
+    """Refuse files that cannot be written as volumes, before anything is decoded."""
+    for path in paths:
+        if path.suffix.lower() not in EXTENSIONS:
+            raise NeuvolError(f"{path}: unknown volume file extension '{path.suffix}' (known: {', '.join(EXTENSIONS)})")
+        if not path.parent.is_dir():
+            raise NeuvolError(f"{path}: directory {path.parent} does not exist")
+        if path.is_dir():
+            raise NeuvolError(f"{path}: is a directory, not a volume file")
+
+
+def decoded_file_problem(path: Path, dims: tuple[int, int, int], dtype: str, index_to_world: np.ndarray) -> str | None:
+    """Why `path` is not a whole decode at `dims` in `dtype` as `write_decoded` writes it, or None
+    when it is: it must read back (a truncated file does not) with those dims and dtype. A .vdb
+    keeps only nonzero voxels as float32 (float64 for float64): its active box must lie inside the
+    `dims` grid on the `index_to_world` lattice."""
+    from .volume_io import read_volume
+
+    path = Path(path)
+    raw = path.suffix.lower() == ".raw"
+    try:
+        v = read_volume(path, shape=dims if raw else None, dtype=dtype if raw else None, allow_empty=True)
+    except NeuvolError as e:
+        return str(e).removeprefix(f"{path}: ")
+    if path.suffix.lower() != ".vdb":
+        if v.dims != tuple(dims) or v.data.dtype != np.dtype(dtype):
+            return f"{'x'.join(map(str, v.dims))} {v.data.dtype}, not {'x'.join(map(str, dims))} {dtype}"
+        return None
+    want = np.dtype("float64" if np.dtype(dtype) == np.float64 else "float32")
+    if v.data.dtype != want:
+        return f"a {v.data.dtype} grid, not {want}"
+    m, got = np.asarray(index_to_world, dtype=np.float64), np.asarray(v.index_to_world)
+    scale = np.abs(m[:3, :3]).max()
+    if not np.allclose(got[:3, :3], m[:3, :3], rtol=1e-5, atol=1e-6 * scale):
+        return "its voxels differ from the decode's lattice"
+    if v.data.size == 0:
+        return None
+    lo = np.linalg.solve(m[:3, :3], got[:3, 3] - m[:3, 3])  # its first voxel, in the decode grid's indices
+    if not np.allclose(lo, np.rint(lo), atol=1e-3) or (np.rint(lo) < 0).any() \
+            or (np.rint(lo) + v.dims > np.asarray(dims)).any():
+        return f"its active box does not lie inside the {'x'.join(map(str, dims))} grid"
+    return None
 
 
 def _values(asset: Asset, dims: tuple[int, int, int], time: float | None, dtype: str, normalised: bool,

@@ -6,6 +6,7 @@ image where a good one was.
 from __future__ import annotations
 
 import os
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -114,3 +115,82 @@ def save_image(path: str | os.PathLike, rgba: np.ndarray, depth: np.ndarray | No
         save_png(path, rgba)
     else:
         raise NeuvolError(f"{path}: output must end in .exr or .png")
+
+
+def image_problem(path: str | os.PathLike, width: int, height: int) -> str | None:
+    """Why `path` is not a whole image of `width` x `height` as `save_image` writes it (EXR: R, G,
+    B, A and Z; PNG: RGBA), or None when it is: what a resumed frame render checks before it
+    skips a frame. A file cut short (a killed writer that was not atomic, a full disk) is found
+    by its own structure, before any pixel is decoded."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".exr":
+            cut = _exr_cut_short(path)
+            if cut:
+                return cut
+            rgba, depth = load_exr(path)
+            if depth is None:
+                return "EXR lacks channel Z"
+        elif suffix == ".png":
+            with open(path, "rb") as f:
+                f.seek(max(path.stat().st_size - 12, 0))
+                if f.read() != _PNG_END:
+                    return "truncated PNG (no IEND chunk at its end)"
+            from PIL import Image
+
+            with Image.open(path) as im:
+                if im.mode != "RGBA":
+                    return f"PNG is {im.mode}, not RGBA"
+            rgba = load_png(path)
+        else:
+            return f"not an image neuvol writes ('{path.suffix}')"
+    except NeuvolError as e:
+        return str(e).removeprefix(f"{path}: ")
+    except (OSError, SyntaxError, ValueError) as e:  # PIL's errors for a damaged file
+        return f"unreadable ({' '.join(str(e).split()) or type(e).__name__})"
+    if rgba.shape[:2] != (height, width):
+        return f"{rgba.shape[1]}x{rgba.shape[0]}, not {width}x{height}"
+    return None
+
+
+_PNG_END = b"\0\0\0\0IEND\xaeB`\x82"  # the IEND chunk: length 0, type, CRC
+_EXR_LINES_PER_CHUNK = {0: 1, 1: 1, 2: 1, 3: 16, 4: 32, 5: 16, 6: 32, 7: 32, 8: 32, 9: 256}  # by compression
+
+
+def _exr_cut_short(path: Path) -> str | None:
+    """Why a single-part scanline EXR is incomplete (a chunk offset not filled in, or the last
+    chunk not ending at the end of the file), else None; other EXR kinds are left to the reader.
+    OpenEXR itself prints warnings on stdout for such files, which would spoil `--json`."""
+    data = path.read_bytes()
+    if len(data) < 8 or data[:4] != b"v/1\x01":
+        return "not an EXR file"
+    if int.from_bytes(data[4:8], "little") & 0x1A00:  # tiled, deep or multi-part
+        return None
+    pos, attrs = 8, {}
+    try:
+        while data[pos] != 0:
+            name_end = data.index(b"\0", pos)
+            type_end = data.index(b"\0", name_end + 1)
+            (size,) = struct.unpack_from("<i", data, type_end + 1)
+            attrs[data[pos:name_end]] = data[type_end + 5:type_end + 5 + size]
+            pos = type_end + 5 + size
+        pos += 1
+        _, y_min, _, y_max = struct.unpack("<4i", attrs[b"dataWindow"])
+        lines = _EXR_LINES_PER_CHUNK.get(attrs[b"compression"][0])
+    except (IndexError, ValueError, KeyError, struct.error):
+        return "truncated EXR (its header is incomplete)"
+    if lines is None:
+        return None
+    chunks = -(-(y_max - y_min + 1) // lines)
+    table_end = pos + 8 * chunks
+    if chunks < 1 or len(data) < table_end:
+        return "truncated EXR (its chunk table is incomplete)"
+    offsets = struct.unpack_from(f"<{chunks}Q", data, pos)
+    last = max(offsets)
+    if min(offsets) < table_end or last + 8 > len(data):
+        return "truncated EXR (chunks missing)"
+    (size,) = struct.unpack_from("<i", data, last + 4)
+    if last + 8 + size != len(data):
+        return f"truncated EXR ({len(data)} bytes; its last chunk ends at byte {last + 8 + size})"
+    return None
