@@ -9,6 +9,7 @@ previous asset.
 from __future__ import annotations
 
 import json
+import math
 import os
 import struct
 import zlib
@@ -18,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_write_bytes
-from .bricks import BrickGrid
+from .bricks import BrickGrid, brick_grid_shape
 from .config import NetworkConfig
 from .errors import NeuvolError
 
@@ -27,6 +28,7 @@ FORMAT_VERSION = 1
 PREFIX = struct.Struct("<8sIII")  # magic, version, header bytes, header crc32
 MAX_HEADER_BYTES = 1 << 20
 MAX_SECTIONS = 4096
+MAX_VOXELS = 1 << 31  # the largest source (and decode) neuvol handles: 2048 x 1024 x 1024
 DTYPES = {"float16": np.float16, "float32": np.float32, "uint8": np.uint8}
 
 
@@ -146,8 +148,8 @@ def load_asset(path: str | os.PathLike) -> Asset:
 
 def load_asset_bytes(data: bytes, name: str = "<asset>") -> Asset:
     """Parse and validate an asset held in memory (e.g. embedded in a .blend)."""
-    def bad(msg: str) -> NeuvolError:
-        return NeuvolError(f"{name}: not a valid neuvol asset: {msg}")
+    def bad(msg: str) -> NeuvolError:  # one line, whatever the file's strings hold
+        return NeuvolError(f"{name}: not a valid neuvol asset: {' '.join(msg.split())}")
 
     if len(data) < PREFIX.size:
         raise bad(f"file is only {len(data)} bytes (truncated?)")
@@ -163,11 +165,13 @@ def load_asset_bytes(data: bytes, name: str = "<asset>") -> Asset:
         raise bad("header checksum mismatch (file altered or damaged)")
     try:
         d = zlib.decompressobj()
-        text = d.decompress(packed, 16 * MAX_HEADER_BYTES)
+        # Real headers expand 1.5-3.5x; capping the expansion keeps a small file from parsing
+        # into hundreds of MB of JSON objects (16 MiB of "[],[],..." deflates to 16 KiB).
+        text = d.decompress(packed, min(16 * MAX_HEADER_BYTES, 16 * hlen + 65536))
         if d.unconsumed_tail:
             raise bad("header expands beyond the size limit")
         header = json.loads(text)
-    except (zlib.error, UnicodeDecodeError, json.JSONDecodeError) as e:
+    except (zlib.error, ValueError, RecursionError) as e:  # ValueError: also JSON, UTF-8, int digit limit
         raise bad(f"header is unreadable ({e})") from None
     if not isinstance(header, dict) or header.get("format") != "neuvol":
         raise bad("header is not a neuvol header")
@@ -175,7 +179,7 @@ def load_asset_bytes(data: bytes, name: str = "<asset>") -> Asset:
         return _decode(header, memoryview(data)[PREFIX.size + hlen:], bad)
     except NeuvolError:
         raise
-    except (KeyError, TypeError, ValueError, IndexError) as e:
+    except (KeyError, TypeError, ValueError, IndexError, OverflowError) as e:
         raise bad(f"header field missing or malformed ({type(e).__name__}: {e})") from None
 
 
@@ -193,7 +197,7 @@ def _decode(header: dict, body: memoryview, bad) -> Asset:
         if any(n < 0 for n in shape) or len(shape) > 5:
             raise bad(f"section {s['name']!r} has an invalid shape {shape}")
         nbytes, offset = int(s["nbytes"]), int(s["offset"])
-        if int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize != nbytes:
+        if math.prod(shape) * np.dtype(dtype).itemsize != nbytes:  # exact: int64 would wrap (and warn)
             raise bad(f"section {s['name']!r}: size {nbytes} does not match shape {shape}")
         if offset != expected or offset + nbytes > len(body):
             raise bad(f"section {s['name']!r} lies outside the file ({len(body)} data bytes; truncated?)")
@@ -205,7 +209,12 @@ def _decode(header: dict, body: memoryview, bad) -> Asset:
     if expected != len(body):
         raise bad(f"{len(body) - expected} unexpected bytes after the last section")
 
-    cfg = NetworkConfig.from_dict(header["network"])
+    try:
+        cfg = NetworkConfig.from_dict(header["network"])
+    except NeuvolError as e:
+        raise bad(str(e)) from None
+    if cfg.hidden_layers >= len(table):  # before layer_shapes() builds a list that long
+        raise bad(f"{cfg.hidden_layers} hidden layers but only {len(table)} sections")
     weights, biases = [], []
     for i, (o, n) in enumerate(cfg.layer_shapes()):
         w, b = arrays.get(f"layer{i}.weight"), arrays.get(f"layer{i}.bias")
@@ -222,14 +231,19 @@ def _decode(header: dict, body: memoryview, bad) -> Asset:
         if q is None or lohi is None or q.shape != want or lohi.shape != (cfg.latent_features, 2):
             raise bad(f"latent grid {k} missing or not of shape {want}")
         grids.append(LatentGrid(q, lohi[:, 0].copy(), lohi[:, 1].copy()))
-    if not keyframes or keyframes != sorted(keyframes):
-        raise bad("keyframe times must be a non-empty increasing list")
+    if not keyframes or keyframes != sorted(keyframes) or len(set(keyframes)) != len(keyframes) \
+            or not all(math.isfinite(t) for t in keyframes):
+        raise bad("keyframe times must be a non-empty increasing list of finite numbers")
     dims = tuple(int(n) for n in header["dims"])
-    if len(dims) != 3 or min(dims) < 1:
+    if len(dims) != 3 or min(dims) < 1 or math.prod(dims) > MAX_VOXELS:
         raise bad(f"invalid dims {dims}")
     bricks = None
     if "bricks" in arrays:
-        bricks = BrickGrid(arrays["bricks"], int(header["brick_size"]))
+        brick = int(header["brick_size"])
+        want = brick_grid_shape(dims, brick) + (2,) if brick >= 1 else None
+        if want is None or arrays["bricks"].shape != want:
+            raise bad(f"brick grid of shape {arrays['bricks'].shape} does not fit {brick}-voxel bricks of {dims}")
+        bricks = BrickGrid(arrays["bricks"], brick)
     m = np.array(header["index_to_world"], dtype=np.float64)
     if m.shape != (16,) or not np.isfinite(m).all():
         raise bad("index_to_world must be 16 finite numbers")

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from neuvol.core.budget import BRICK_SHARE, choose_brick, fit_latent_res
+from neuvol.core.budget import BRICK_SHARE, HEADER_RESERVE, choose_brick, fit_latent_res
 from neuvol.core.bricks import brick_grid_bytes
 from neuvol.core.compress import build_asset
 from neuvol.core.config import NetworkConfig
@@ -10,18 +10,26 @@ from neuvol.core.errors import NeuvolError
 from neuvol.core.model import FVSRN
 from neuvol.core.volume import Volume
 
+DIMS = [(256, 256, 128), (64, 96, 64), (302, 302, 302), (193, 229, 193), (66, 66, 66)]
+RATIOS = [10, 30, 100, 300]
+DEFAULT, SMALL = NetworkConfig(), NetworkConfig(channels=16, hidden_layers=1)
+# The default network's fp16 weights alone (7.4 KB) exceed 1:100 of a uint8 64x96x64 (3.9 KB) or
+# 66^3 (2.9 KB); the small one (1.1 KB of weights) fits 1:100 of both, and 1:300 of neither, whose
+# budgets (1.3 KB, 958 B) barely hold the 1 KiB header reserve.
+TOO_SMALL = [((64, 96, 64), 100, "default"), ((64, 96, 64), 300, "default"), ((66, 66, 66), 100, "default"),
+             ((66, 66, 66), 300, "default"), ((64, 96, 64), 300, "small"), ((66, 66, 66), 300, "small")]
+CASES = [(d, r, "default") for d in DIMS for r in RATIOS if (d, r, "default") not in TOO_SMALL] \
+    + [((64, 96, 64), 100, "small"), ((66, 66, 66), 100, "small")]
 
-@pytest.mark.parametrize("dims", [(256, 256, 128), (64, 96, 64), (302, 302, 302), (193, 229, 193), (66, 66, 66)])
-@pytest.mark.parametrize("ratio", [10, 30, 100, 300])
-def test_grid_fills_but_never_exceeds_the_budget(dims, ratio):
+
+@pytest.mark.parametrize("dims, ratio, net", CASES)
+def test_grid_fills_but_never_exceeds_the_budget(dims, ratio, net):
+    """Every case outside TOO_SMALL must fit (a refusal fails the test; it used to pass it)."""
+    base = {"default": DEFAULT, "small": SMALL}[net]
     src = int(np.prod(dims))
     limit = src // ratio
     brick = choose_brick(dims, limit)
-    try:
-        cfg = fit_latent_res(NetworkConfig(), dims, limit, brick)
-    except NeuvolError as e:
-        assert "too small" in str(e)
-        return
+    cfg = fit_latent_res(base, dims, limit, brick)
     rx, ry, rz = cfg.latent_res
     grid = 16 * rx * ry * rz
     fixed = 2 * cfg.parameter_count() + 16 * 8 + brick_grid_bytes(dims, brick)
@@ -32,6 +40,21 @@ def test_grid_fills_but_never_exceeds_the_budget(dims, ratio):
     # the grid keeps the volume's aspect within a texel
     scale = np.array(cfg.latent_res) / np.array(dims)
     assert scale.max() - scale.min() <= 1.0 / min(cfg.latent_res) + 1e-9 or min(cfg.latent_res) == 2
+
+
+@pytest.mark.parametrize("dims, ratio, net", TOO_SMALL)
+def test_a_budget_below_the_smallest_asset_is_refused(dims, ratio, net):
+    """The cases no grid can meet: refused with the smallest size that would fit (what the user
+    needs to pick a ratio), and only these: each really is below that size."""
+    base = {"default": DEFAULT, "small": SMALL}[net]
+    limit = int(np.prod(dims)) // ratio
+    brick = choose_brick(dims, limit)
+    # the file with a 2x2x2 grid: header reserve, fp16 weights, grid ranges, brick grid, 8 texels
+    need = HEADER_RESERVE + 2 * base.parameter_count() + 16 * 8 + brick_grid_bytes(dims, brick) + 16 * 8
+    assert limit < need
+    with pytest.raises(NeuvolError, match=rf"^budget of {limit} bytes is too small: the smallest asset for this "
+                                          rf"network is {need} bytes; lower --ratio or use a smaller network$"):
+        fit_latent_res(base, dims, limit, brick)
 
 
 def test_real_asset_file_fits(tmp_path):

@@ -1,19 +1,25 @@
 """`neuvol` end to end on real data, and every user mistake: exit 2, one line, nothing written."""
 import json
+import queue
 import re
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from neuvol.core.cli import main
+from neuvol.core.metrics import psnr
+from neuvol.core.volume_io import read_volume
 
 FUEL = "volumes/fuel_64x33x32_uint8.raw"
+EPOCHS = 15  # ~35 dB on fuel at 1:5 (6 epochs gave 22.6 dB, too near the 19-20 dB of trivial fields)
 
 
 def run(capsys, *argv):
@@ -22,12 +28,38 @@ def run(capsys, *argv):
     return code, out, err
 
 
+def _readline(proc: subprocess.Popen, timeout: float) -> str:
+    """One line of the child's stdout within `timeout` seconds: a child that hangs fails the test
+    (and is killed by `_killed_on_failure`) instead of hanging the suite with it."""
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: lines.put(proc.stdout.readline()), daemon=True).start()
+    try:
+        line = lines.get(timeout=timeout)
+    except queue.Empty:
+        pytest.fail(f"no line from the child in {timeout} s")
+    if not line:
+        pytest.fail(f"the child closed stdout (exit {proc.poll()})")
+    return line
+
+
+@contextmanager
+def _killed_on_failure(proc: subprocess.Popen):
+    """Kill and reap the child if the block fails (a timeout included), so none outlives its test."""
+    try:
+        yield proc
+    except BaseException:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        raise
+
+
 @pytest.fixture(scope="module")
 def fuel_asset(tmp_path_factory, shared_data):
     """One CLI compression of a small real volume, shared by the tests below."""
     d = tmp_path_factory.mktemp("cli")
     out = d / "fuel.nvol"
-    code = main(["compress", str(shared_data / FUEL), "-o", str(out), "--ratio", "5", "--epochs", "6",
+    code = main(["compress", str(shared_data / FUEL), "-o", str(out), "--ratio", "5", "--epochs", str(EPOCHS),
                  "--progress", "none", "--json"])
     assert code == 0
     return out
@@ -40,7 +72,7 @@ def test_compress_reports_and_meets_the_ratio(fuel_asset, shared_data, capsys):
     assert info["asset_bytes"] == fuel_asset.stat().st_size
     assert info["original_bytes"] == (shared_data / FUEL).stat().st_size == 64 * 33 * 32
     assert info["ratio"] >= 5.0
-    assert info["dims"] == [64, 33, 32] and info["epochs"] == 6
+    assert info["dims"] == [64, 33, 32] and info["epochs"] == EPOCHS
     for key in ("psnr_db", "ratio", "asset_bytes", "original_bytes", "train_seconds", "epochs"):
         assert info[key] is not None
 
@@ -53,27 +85,37 @@ def test_evaluate_agrees_with_what_compress_measured(fuel_asset, shared_data, ca
     assert code == 0
     assert ev["psnr_db"] == pytest.approx(info["psnr_db"], abs=1e-3)
     assert ev["ratio"] == pytest.approx(info["ratio"], rel=1e-6)
-    assert 20 < ev["psnr_db"] < 80
+    # Learned, not trivial: an all-zero field scores 19.0 dB on fuel, its mean 19.3 dB, fuel
+    # mirrored in x 20.2 dB; the asset measured ~35 dB.
+    ref = read_volume(shared_data / FUEL).data.astype(np.float64)
+    trivial = max(psnr(ref, f) for f in (np.zeros_like(ref), np.full_like(ref, ref.mean()), ref[:, :, ::-1]))
+    assert ev["psnr_db"] > trivial + 8, (ev["psnr_db"], trivial)
+    # A 13 KB network does not hold a 67 KB volume near-losslessly: above 60 dB the evaluation
+    # has compared the asset with its own decode rather than with the volume.
+    assert ev["psnr_db"] < 60
 
 
 @pytest.mark.parametrize("ext", ["raw", "npy", "vdb"])
-def test_decode_writes_every_format(fuel_asset, tmp_path, capsys, ext):
-    from neuvol.core.volume_io import read_volume
-
+def test_decode_writes_every_format(fuel_asset, shared_data, tmp_path, capsys, ext):
+    """The decoded file is what a user keeps, so it is measured against the original volume: as
+    good as the asset (the PSNR compress measured on it), the uint8 formats' rounding included
+    (half a step, 59 dB on its own: < 0.1 dB at ~35 dB). A decode misplaced by a voxel, flipped or
+    scaled would cost many dB."""
     out = tmp_path / f"fuel_64x33x32_uint8.{ext}"
     code, _, err = run(capsys, "decode", fuel_asset, "-o", out)
     assert code == 0, err
     vol = read_volume(out)
     assert vol.dims == (64, 33, 32)
     assert vol.data.dtype == (np.float32 if ext == "vdb" else np.uint8)
-    code, res, _ = run(capsys, "evaluate", fuel_asset, out, "--json")
-    if ext != "vdb":  # rounding to uint8 costs little against the network's own error
-        assert json.loads(res)["psnr_db"] > 35
+    np.testing.assert_array_equal(vol.index_to_world, read_volume(shared_data / FUEL).index_to_world)
+    _, out_json, _ = run(capsys, "info", fuel_asset, "--json")
+    asset_psnr = json.loads(out_json)["psnr_db"]
+    ref = read_volume(shared_data / FUEL).data
+    got = psnr(ref.astype(np.float32), vol.data.astype(np.float32), 255.0)
+    assert got == pytest.approx(asset_psnr, abs=0.01 if ext == "vdb" else 0.2)
 
 
 def test_decode_at_another_resolution_keeps_the_box(fuel_asset, tmp_path, capsys):
-    from neuvol.core.volume_io import read_volume
-
     out = tmp_path / "half.npy"
     assert run(capsys, "decode", fuel_asset, "-o", tmp_path / "full.vdb")[0] == 0
     assert run(capsys, "decode", fuel_asset, "-o", tmp_path / "half.vdb", "--resolution", 32, 17, 16)[0] == 0
@@ -155,16 +197,19 @@ def test_interrupt_keeps_the_best_model_and_reports_done(tmp_path, shared_data, 
         [sys.executable, "-m", "neuvol.core.cli", "compress", str(shared_data / FUEL), "-o", str(out),
          "--ratio", "5", "--time-limit", "600", "--progress", "jsonl"],
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    first = json.loads(proc.stdout.readline())
-    assert first["event"] == "progress" and first["epoch"] == 1
-    for _ in range(times):
-        if how == "sigint":
-            proc.send_signal(signal.SIGINT)
-        else:
-            proc.stdin.write("stop\n")
-            proc.stdin.flush()
-        time.sleep(0.05)
-    rest, err = proc.communicate(timeout=120)
+    with _killed_on_failure(proc):
+        first = json.loads(_readline(proc, timeout=120))
+        while first["event"] == "phase":  # load, train: then the first epoch's progress
+            first = json.loads(_readline(proc, timeout=120))
+        assert first["event"] == "progress" and first["epoch"] == 1
+        for _ in range(times):
+            if how == "sigint":
+                proc.send_signal(signal.SIGINT)
+            else:
+                proc.stdin.write("stop\n")
+                proc.stdin.flush()
+            time.sleep(0.05)
+        rest, err = proc.communicate(timeout=120)
     records = [json.loads(line) for line in rest.splitlines()]
     assert proc.returncode == 0, err
     done = records[-1]

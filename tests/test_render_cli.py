@@ -83,11 +83,38 @@ def test_render_volume_and_compare_with_itself(tmp_path, capsys):
     assert run(["render", str(FUEL), "-o", str(out), "--width", "32", "--height", "32"]) == 0
     assert load_png(out)[..., 3].max() > 0
     capsys.readouterr()
-    # a volume against itself: the comparison machinery must report a perfect match
+    # sanity only (both sides take the same path): identical inputs are a perfect match
     assert run(["compare-render", str(FUEL), str(FUEL), "--views", "2", "--width", "24", "--height", "24",
                 "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert len(summary["views"]) == 2 and summary["min_ssim"] == pytest.approx(1.0)
+
+
+def test_compare_render_tells_a_matching_render_from_a_wrong_one(tmp_path, capsys):
+    """An asset against its own decode goes through two different renderers (the marcher
+    evaluating the network, and trilinear lookups in a voxel grid) and must match closely; the
+    decode flipped along x or z, what an axis-order bug in either renderer looks like, must not.
+    Measured: 34-37 dB and SSIM >= 0.987 per view, against 17-20 dB and SSIM <= 0.74 flipped."""
+    from neuvol.core.cli import main
+    from neuvol.core.volume_io import read_volume, write_volume
+
+    asset = random_asset(tmp_path / "a.nvol")
+    assert main(["decode", str(asset), "-o", str(tmp_path / "d.npz"), "--device", "cpu"]) == 0
+    dense = read_volume(tmp_path / "d.npz")
+    for axis in (0, 2):  # (Z, Y, X) data
+        write_volume(tmp_path / f"flip{axis}.npz", np.flip(dense.data, axis).copy(), index_to_world=dense.index_to_world)
+    capsys.readouterr()
+
+    def compare(volume):
+        assert run(["compare-render", str(asset), str(volume), "--views", "4", "--width", "32", "--height", "32",
+                    "--json"]) == 0
+        return json.loads(capsys.readouterr().out)
+
+    good = compare(tmp_path / "d.npz")
+    assert good["mean_psnr"] > 30 and good["min_ssim"] > 0.95
+    for axis in (0, 2):
+        wrong = compare(tmp_path / f"flip{axis}.npz")
+        assert wrong["mean_psnr"] < 25 and wrong["min_ssim"] < 0.85, axis
 
 
 def test_device_choice_falls_back_to_the_cpu_with_a_reason(tmp_path, capsys, monkeypatch):

@@ -125,9 +125,14 @@ def test_two_frame_sequence_midpoint_is_the_trained_midpoint():
                                              threads=1), times=times)
     asset = _asset(result.model, cfg, [10.0, 14.0], dims=(x, y, z))
     assert asset.config.time_encoding == "direct"
-    for t, frame in ((10.0, stack[0]), (14.0, stack[1])):
-        err = decode_normalised(asset, time=t) - frame
-        assert np.sqrt(np.mean(err ** 2)) < 0.12  # each keyframe learned its own frame
+    rmse = lambda a, b: float(np.sqrt(np.mean((a - b) ** 2)))
+    for t, frame, other in ((10.0, stack[0], stack[1]), (14.0, stack[1], stack[0])):
+        # Each keyframe learned its own frame: measured 0.015. The bound must fail the wrong
+        # answers, an all-zero field (0.075) and the frames swapped (0.105), with room to spare.
+        assert min(rmse(0.0, frame), rmse(other, frame)) > 1.5 * 0.04
+        decoded = decode_normalised(asset, time=t)
+        assert rmse(decoded, frame) < 0.04
+        assert rmse(decoded, frame) < 0.25 * rmse(decoded, other)  # far nearer its own frame than the other
     mid = decode_normalised(asset, time=12.0)
     stored = _as_stored(FVSRN(cfg, 2), asset)
     from neuvol.core.evaluator import voxel_centres
