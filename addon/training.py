@@ -123,6 +123,15 @@ def format_progress(event: dict) -> str:
     return " · ".join(parts)
 
 
+PHASES = {"scan": "reading the frames", "load": "loading", "train": "training", "evaluate": "measuring quality",
+          "save": "saving"}
+
+
+def format_phase(event: dict) -> str:
+    """The status line while the child does something other than an epoch (core/trainer.Phase)."""
+    return PHASES.get(str(event.get("phase")), str(event.get("phase", ""))) + "…"
+
+
 def format_seconds(seconds: float) -> str:
     seconds = max(0.0, seconds)
     if seconds < 60:
@@ -299,6 +308,8 @@ class TrainingJob:
             self.last_progress = event
             self.fraction = min(1.0, max(0.0, float(event.get("fraction", 0.0))))
             self.status = format_progress(event)
+        elif kind == "phase" and event.get("phase") != "train":  # training shows its epochs instead
+            self.status = format_phase(event)
         elif kind == "done":
             self.result = event
             self.fraction = 1.0

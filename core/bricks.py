@@ -9,6 +9,7 @@ function maps to zero opacity. Stored in the asset (counted in the compression r
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -56,18 +57,34 @@ def compute_brick_grid(values: np.ndarray, brick: int = DEFAULT_BRICK, margin: f
     margin widens every range: a trilinear grid never leaves the range of its samples, but a
     network can overshoot between the voxel centres it was decoded at.
     """
-    v = np.asarray(values, dtype=np.float32)
-    # Dilate by one voxel so each brick covers the samples trilinear filtering mixes into it.
-    vmin = dilate(v, np.minimum)
-    vmax = dilate(v, np.maximum)
-    shape = brick_grid_shape((v.shape[2], v.shape[1], v.shape[0]), brick)
-    pad = [(0, s * brick - n) for s, n in zip(shape, v.shape)]
-    vmin = np.pad(vmin, pad, mode="edge")
-    vmax = np.pad(vmax, pad, mode="edge")
+    z, y, x = values.shape
+    return brick_grid_from_slabs(lambda a, b: values[a:b], (x, y, z), brick, margin)
+
+
+def brick_grid_from_slabs(read: Callable[[int, int], np.ndarray], dims: tuple[int, int, int],
+                          brick: int = DEFAULT_BRICK, margin: float = 0.0) -> BrickGrid:
+    """`compute_brick_grid` of a field read in z-slabs, `read(a, b)` giving voxels z in [a, b),
+    in increasing order (a slab's first and last slices are re-read as the next one's border):
+    a 1024^3 field is decoded a few million voxels at a time, never whole."""
+    x, y, z = dims
+    shape = brick_grid_shape(dims, brick)
     bz, by, bx = shape
-    lo = vmin.reshape(bz, brick, by, brick, bx, brick).min(axis=(1, 3, 5))
-    hi = vmax.reshape(bz, brick, by, brick, bx, brick).max(axis=(1, 3, 5))
     q = np.empty(shape + (2,), dtype=np.uint8)
-    q[..., 0] = np.clip(np.floor((lo - margin) * 255.0), 0, 255)
-    q[..., 1] = np.clip(np.ceil((hi + margin) * 255.0), 0, 255)
+    rows = max(1, (1 << 22) // (brick * x * y))  # brick rows per slab: ~4M voxels
+    for r0 in range(0, bz, rows):
+        r1 = min(bz, r0 + rows)
+        a, b = r0 * brick, min(z, r1 * brick)
+        ha, hb = max(0, a - 1), min(z, b + 1)
+        v = np.asarray(read(ha, hb), dtype=np.float32)
+        # Dilate by one voxel so each brick covers the samples trilinear filtering mixes into it.
+        vmin = dilate(v, np.minimum)[a - ha:b - ha]
+        vmax = dilate(v, np.maximum)[a - ha:b - ha]
+        pad = [(0, (r1 - r0) * brick - (b - a)), (0, by * brick - y), (0, bx * brick - x)]
+        vmin = np.pad(vmin, pad, mode="edge")
+        vmax = np.pad(vmax, pad, mode="edge")
+        n = r1 - r0
+        lo = vmin.reshape(n, brick, by, brick, bx, brick).min(axis=(1, 3, 5))
+        hi = vmax.reshape(n, brick, by, brick, bx, brick).max(axis=(1, 3, 5))
+        q[r0:r1, ..., 0] = np.clip(np.floor((lo - margin) * 255.0), 0, 255)
+        q[r0:r1, ..., 1] = np.clip(np.ceil((hi + margin) * 255.0), 0, 255)
     return BrickGrid(q, brick)

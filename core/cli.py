@@ -52,6 +52,17 @@ def _is_sequence(path: str, args) -> bool:
     return is_sequence(path) or args.frames is not None
 
 
+def _scan_sequence(path: str, args, group=None):
+    """A sequence to stream frames from (core/sequence_io.SequenceBox): nothing held whole."""
+    from .sequence_io import is_sequence, parse_frames, scan_sequence
+
+    if not is_sequence(path):
+        raise NeuvolError(f"{path}: --frames needs a frame pattern (name_####.vdb or name_%04d.vdb) or a directory")
+    frames = parse_frames(args.frames) if args.frames is not None else None
+    return scan_sequence(path, frames=frames, shape=tuple(args.shape) if args.shape else None,
+                         dtype=args.dtype, byteorder=args.byteorder, grid=args.grid, group=group)
+
+
 def _read_sequence(path: str, args, box=None):
     from .sequence_io import is_sequence, parse_frames, read_sequence
 
@@ -80,22 +91,35 @@ def cmd_compress(args) -> int:
     from .asset import save_asset
     from .compress import CompressSettings, compress
     from .config import NetworkConfig
+    from .distributed import from_environment
+    from .memory import parse_size
     from .progress_bar import JsonLines, ProgressBar
+    from .trainer import Phase
 
     out = Path(args.output)
     if out.suffix.lower() != ".nvol":
         raise NeuvolError(f"{out}: the output must end in .nvol")
     if not out.parent.exists():
         raise NeuvolError(f"{out}: directory {out.parent} does not exist")
+    memory_limit = parse_size(args.memory_limit) if args.memory_limit is not None else None
+    group = from_environment(args.device)  # started by torchrun: one process of several
+    reporter = {"bar": ProgressBar(), "jsonl": JsonLines(), "none": None}[args.progress]
+    if (args.progress == "bar" and (args.json or not sys.stderr.isatty())) or (group is not None and not group.leader):
+        reporter = None
+    on_phase = reporter.phase if reporter is not None else None
     sequence = _is_sequence(args.input, args)
     if not sequence:
         given = [o for o, v in (("--keyframe-every", args.keyframe_every), ("--train-every", args.train_every),
                                 ("--time-encoding", args.time_encoding)) if v is not None]
         if given:
             raise NeuvolError(f"{args.input}: {given[0]} applies to sequences (a name_####.vdb pattern or a directory)")
+        if on_phase is not None:
+            on_phase(Phase("load", args.input))
         volume = _read(args.input, args)
     else:
-        volume = _read_sequence(args.input, args)
+        if on_phase is not None:
+            on_phase(Phase("scan", f"{args.input}: box, value range and size of every frame, one at a time"))
+        volume = _scan_sequence(args.input, args, group)
     network = NetworkConfig(channels=args.channels, hidden_layers=args.layers,
                             latent_features=args.latent_features, activation=args.activation,
                             time_encoding=(args.time_encoding or "direct") if sequence else "none")
@@ -103,12 +127,10 @@ def cmd_compress(args) -> int:
                                 epochs=args.epochs, time_limit=args.time_limit, lr=args.lr, loss=args.loss,
                                 sampling=args.sampling, seed=args.seed, device=args.device,
                                 threads=args.threads, keyframe_every=args.keyframe_every or 10,
-                                train_every=args.train_every or 1)
-    reporter = {"bar": ProgressBar(), "jsonl": JsonLines(), "none": None}[args.progress]
-    if args.progress == "bar" and (args.json or not sys.stderr.isatty()):
-        reporter = None
+                                train_every=args.train_every or 1, memory_limit=memory_limit,
+                                full_evaluation=args.full_evaluation)
     snapshot = None
-    if args.snapshot_every > 0:
+    if args.snapshot_every > 0 and (group is None or group.leader):
         from .snapshots import SnapshotWriter, snapshot_path
 
         snapshot = SnapshotWriter(snapshot_path(out), args.snapshot_every)
@@ -123,15 +145,22 @@ def cmd_compress(args) -> int:
                           f"{'x'.join(map(str, volume.dims))} box, {volume.nbytes} voxel bytes; a keyframe every "
                           f"{settings.keyframe_every}, training on every {settings.train_every}", file=sys.stderr)
                 result = compress_sequence(volume, settings, progress=reporter, should_stop=stopping,
-                                           snapshot=snapshot)
+                                           snapshot=snapshot, on_phase=on_phase, group=group)
             else:
-                result = compress(volume, settings, progress=reporter, should_stop=stopping, snapshot=snapshot)
+                result = compress(volume, settings, progress=reporter, should_stop=stopping, snapshot=snapshot,
+                                  on_phase=on_phase, group=group)
+            if result is None:  # a process other than rank 0 of a distributed run: rank 0 saves
+                return 0
+            if on_phase is not None:
+                on_phase(Phase("save", str(out)))
             save_asset(result.asset, out)
         finally:
             if reporter is not None:
                 reporter.close()
             if snapshot is not None:
                 snapshot.remove()
+            if group is not None:
+                group.close()
         summary = {**result.summary(), "output": str(out), "input": args.input}
         if args.progress == "jsonl":
             JsonLines().emit({"event": "done", **summary})
@@ -140,8 +169,11 @@ def cmd_compress(args) -> int:
         else:
             frames = "" if result.frames is None else \
                 f" pooled over {len(result.frames)} frames ({summary['trained_frames']} trained, {len(result.asset.keyframes)} keyframes)"
-            print(f"{out}: {summary['asset_bytes']} bytes, ratio 1:{result.ratio:.1f}, PSNR {result.psnr_db:.2f} dB{frames}, "
-                  f"{result.epochs} epochs in {result.train_seconds:.0f} s ({result.stopped})")
+            ci = result.evaluation.get("psnr_db_ci95")
+            interval = f" (95% interval {ci[0]:.2f}-{ci[1]:.2f}, subsampled)" if ci else ""
+            print(f"{out}: {summary['asset_bytes']} bytes, ratio 1:{result.ratio:.1f}, PSNR {result.psnr_db:.2f} dB"
+                  f"{interval}{frames}, {result.epochs} epochs in {result.train_seconds:.0f} s ({result.stopped}), "
+                  f"peak memory {result.memory['peak_resident_bytes'] / (1 << 20):.0f} MiB")
     return 0
 
 
@@ -470,6 +502,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bar on a terminal's stderr, or JSON lines on stdout for programs (which may "
                         "send 'stop' on stdin to stop early and keep the best model)")
     c.add_argument("--json", action="store_true", help="print the summary as JSON")
+    c.add_argument("--memory-limit", metavar="SIZE",
+                   help="memory the run may use, e.g. 8G or 500M (default: half the RAM); a long sequence "
+                        "then trains from a rotating working set of frames")
+    c.add_argument("--full-evaluation", action="store_true",
+                   help="measure a sequence at every voxel of every frame (default: a random subset "
+                        "with a 95%% confidence interval, so the run ends soon after --time-limit)")
     c.add_argument("--snapshot-every", type=float, default=0.0, metavar="SECONDS",
                    help="while training, save the network so far every SECONDS beside the output "
                         "(NAME.training.nvol, removed at the end) for a viewer to show; 0: off")

@@ -1,8 +1,11 @@
 """Volume (or sequence) in, asset out: budget → train → quantise → measure, as one call.
 
-The PSNR reported is measured by decoding the quantised asset exactly as it is saved (fp16
-weights, uint8 grids) at every voxel centre with the numpy evaluator, not on the float model;
-for a sequence at every source frame, trained or not, pooled over frames (mean MSE first).
+The PSNR reported is measured on the quantised asset exactly as it is saved (fp16 weights,
+uint8 grids) with the numpy evaluator, not on the float model: at every voxel centre of a
+single volume; for a sequence at every source frame, trained or not, pooled over frames (mean
+MSE first), on a random subset of voxels unless `full_evaluation` (core/quality.py).
+Memory is bounded by `memory_limit`: sources stay in their dtype (a .raw or .npy file mapped,
+not read) and a long sequence trains from a rotating working set of frames (core/working_set.py).
 """
 from __future__ import annotations
 
@@ -15,7 +18,7 @@ from typing import Callable
 import numpy as np
 
 from .asset import Asset, LatentGrid, load_asset_bytes
-from .bricks import brick_grid_bytes, compute_brick_grid
+from .bricks import brick_grid_bytes
 
 # How far the network may overshoot its voxel-centre values inside a brick (normalised units);
 # with none, skipping changed bonsai pixels by up to 1e-2.
@@ -23,8 +26,9 @@ NETWORK_BRICK_MARGIN = 4.0 / 255.0
 from .budget import HEADER_RESERVE, choose_brick, fit_latent_res
 from .config import NetworkConfig
 from .errors import NeuvolError
-from .evaluator import decode_normalised
-from .metrics import max_abs_error, mse, psnr_from_mse
+from .memory import STEP_ALLOWANCE, default_limit, mib, peak_resident_bytes, resident_bytes
+from .metrics import psnr_from_mse
+from .quality import Quality, sequence_quality, volume_quality
 from .volume import Volume
 
 
@@ -51,6 +55,8 @@ class CompressSettings:
     threads: int | None = None
     keyframe_every: int = 10  # sequences: a latent grid every K-th frame (and at the last frame)
     train_every: int = 1  # sequences: train on every N-th frame (and every keyframe)
+    memory_limit: int | None = None  # bytes; None: half the physical RAM (core/memory.py)
+    full_evaluation: bool = False  # sequences: every voxel of every frame instead of a subsample
 
 
 @dataclass
@@ -65,6 +71,8 @@ class CompressResult:
     epochs: int
     stopped: str
     frames: list[dict] | None = None  # sequences: {frame, psnr_db, trained} per source frame
+    evaluation: dict = field(default_factory=dict)  # how PSNR was measured (samples, 95 % interval)
+    memory: dict = field(default_factory=dict)  # limit, resident frames, peak resident set
 
     def summary(self) -> dict:
         extra = {}
@@ -82,6 +90,8 @@ class CompressResult:
             "epochs": self.epochs,
             "stopped": self.stopped,
             "latent_res": list(self.asset.config.latent_res),
+            "evaluation": self.evaluation,
+            "memory": self.memory,
             **extra,
         }
 
@@ -111,15 +121,6 @@ def _source_info(volume: Volume) -> dict:
     return info
 
 
-def normalise(volume: Volume) -> tuple[np.ndarray, tuple[float, float]]:
-    """(Z, Y, X) float32 in [0, 1] and the (min, max) it was scaled from."""
-    lo, hi = volume.value_range()
-    if not hi > lo:
-        raise NeuvolError(f"{volume.source or 'volume'}: every voxel is {lo:g}; a constant volume has nothing to compress")
-    data = (volume.data.astype(np.float32) - np.float32(lo)) / np.float32(hi - lo)
-    return data, (lo, hi)
-
-
 def build_asset(model, cfg: NetworkConfig, volume: Volume, value_range, header: dict,
                 keyframes: list[float] | None = None) -> Asset:
     """Quantise a trained torch model into an Asset (fp16 weights, one uint8 grid per keyframe,
@@ -134,13 +135,48 @@ def build_asset(model, cfg: NetworkConfig, volume: Volume, value_range, header: 
     return asset
 
 
-def _train_settings(settings: CompressSettings):
+def _train_settings(settings: CompressSettings, resident_frames: int | None = None):
     from .trainer import TrainSettings  # torch is imported only when training
 
     epochs = settings.epochs or (10**9 if settings.time_limit else 200)
     return TrainSettings(epochs=epochs, time_limit=settings.time_limit, lr=settings.lr,
                          loss=settings.loss, batch_size=settings.batch_size, sampling=settings.sampling,
-                         seed=settings.seed, device=settings.device, threads=settings.threads)
+                         seed=settings.seed, device=settings.device, threads=settings.threads,
+                         resident_frames=resident_frames)
+
+
+def _resident_frames(frames, settings: CompressSettings, source: str) -> tuple[int, dict]:
+    """How many training frames fit the memory limit beside what the process already holds."""
+    from .working_set import memory_for
+
+    limit = settings.memory_limit or default_limit()
+    spare = limit - resident_bytes() - STEP_ALLOWANCE
+    slots = frames.count
+    while slots > 1 and memory_for(frames, slots) > spare:
+        slots = max(1, min(slots - 1, int(spare / (1.25 * frames.frame_bytes))))
+    need = memory_for(frames, max(slots, 1))
+    if need > spare:
+        what = "one frame" if frames.count > 1 else "the volume"
+        raise NeuvolError(f"{source}: --memory-limit {mib(limit)} is too small: {what} needs {mib(need)} "
+                          f"beside the {mib(resident_bytes() + STEP_ALLOWANCE)} training itself takes")
+    return slots, {"limit_bytes": limit, "resident_frames": slots, "training_frames": frames.count}
+
+
+def _phase(on_phase: Callable | None, name: str, detail: str = "") -> None:
+    from .trainer import Phase
+
+    if on_phase is not None:
+        on_phase(Phase(name, detail))
+
+
+def _evaluation(q: Quality, value_span: float) -> dict:
+    if q.samples is None:
+        return {"method": "every voxel"}
+    return {"method": "subsampled", "samples_per_frame": q.samples, "psnr_db_ci95": q.psnr_ci95_db(value_span)}
+
+
+def _memory(info: dict) -> dict:
+    return {**info, "peak_resident_bytes": peak_resident_bytes()}
 
 
 def _seal(asset: Asset, quality: dict, source_bytes: int, limit: int | None) -> tuple[Asset, bytes]:
@@ -171,37 +207,49 @@ def _snapshots(snapshot, build: Callable) -> Callable | None:
 
 def compress(volume: Volume, settings: CompressSettings,
              progress: Callable | None = None, should_stop: Callable[[], bool] | None = None,
-             snapshot=None) -> CompressResult:
+             snapshot=None, on_phase: Callable | None = None, group=None) -> CompressResult | None:
     """Compress one volume into an asset that fits the size target. `snapshot`: a
-    core/snapshots.SnapshotWriter that saves the network as it learns."""
+    core/snapshots.SnapshotWriter that saves the network as it learns. `progress` sees the
+    trainer's Progress per epoch, `on_phase` a trainer.Phase as each step begins. `group`
+    (core/distributed.Group): one process of a data-parallel run; only rank 0 gets a result."""
     from .trainer import train  # torch is imported only when training
+    from .working_set import TrainingFrames
 
-    data, value_range = normalise(volume)
+    value_range = volume.value_range()
+    lo, hi = value_range
+    if not hi > lo:
+        raise NeuvolError(f"{volume.source or 'volume'}: every voxel is {lo:g}; a constant volume has nothing to compress")
     limit = target_bytes(settings, volume.nbytes)
     cfg = settings.network
     brick = choose_brick(volume.dims, limit)
     if limit is not None:
         cfg = fit_latent_res(cfg, volume.dims, limit, brick, source=volume.source)
-    ts = _train_settings(settings)
+    frames = TrainingFrames(1, volume.dims, lambda _: volume.data, value_range, volume.data.dtype)
+    resident, memory = _resident_frames(frames, settings, volume.source or "volume")
+    ts = _train_settings(settings, resident)
     on_epoch = _snapshots(snapshot, lambda model: build_asset(model, cfg, volume, value_range, {}))
-    result = train(data, cfg, ts, progress=progress, should_stop=should_stop, on_epoch=on_epoch)
+    result = train(frames, cfg, ts, progress=progress, should_stop=should_stop, on_epoch=on_epoch, group=group,
+                   on_phase=on_phase)
+    if group is not None and not group.leader:
+        return None
     header = {
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "source": _source_info(volume),
         "training": {"epochs": result.epochs, "seconds": round(result.seconds, 2), "loss": settings.loss,
                      "lr": settings.lr, "sampling": settings.sampling, "seed": settings.seed,
                      "stopped": result.stopped, "samples_per_second": round(result.samples_per_second),
-                     "best_loss": result.best_loss},
+                     "best_loss": result.best_loss, "processes": 1 if group is None else group.size},
     }
     asset = build_asset(result.model, cfg, volume, value_range, header)
-    decoded = decode_normalised(asset)
-    asset.bricks = compute_brick_grid(decoded, brick, margin=NETWORK_BRICK_MARGIN)
-    m = mse(data, decoded) * (value_range[1] - value_range[0]) ** 2
-    p = psnr_from_mse(m, value_range[1] - value_range[0])
-    err = max_abs_error(data, decoded) * (value_range[1] - value_range[0])
+    _phase(on_phase, "evaluate", "every voxel (the empty-space bricks need the decoded field)")
+    q, asset.bricks = volume_quality(asset, volume.data, value_range, brick, NETWORK_BRICK_MARGIN)
+    span = hi - lo
+    p = psnr_from_mse(q.mse * span ** 2, span)
+    err = q.max_abs * span
     asset, blob = _seal(asset, {"psnr_db": round(p, 3), "max_abs_error": err}, volume.nbytes, limit)
     return CompressResult(asset, blob, p, err, volume.nbytes / len(blob), volume.nbytes,
-                          result.seconds, result.epochs, result.stopped)
+                          result.seconds, result.epochs, result.stopped,
+                          evaluation=_evaluation(q, span), memory=_memory(memory))
 
 
 def keyframe_times(frames: list[int], every: int) -> list[float]:
@@ -229,10 +277,14 @@ SEQUENCE_HEADER_PER_FRAME = 12
 
 
 def compress_sequence(seq, settings: CompressSettings, progress: Callable | None = None,
-                      should_stop: Callable[[], bool] | None = None, snapshot=None) -> CompressResult:
-    """Compress a VolumeSequence (core/sequence_io.py) into one asset with a latent grid per
-    keyframe; the size target covers all source frames' voxel bytes."""
+                      should_stop: Callable[[], bool] | None = None, snapshot=None,
+                      on_phase: Callable | None = None, group=None) -> CompressResult | None:
+    """Compress a sequence (core/sequence_io.py: a VolumeSequence in memory, or a SequenceBox
+    whose frames are read on demand) into one asset with a latent grid per keyframe; the size
+    target covers all source frames' voxel bytes. With a `group` each process trains on its
+    share of the training frames and only rank 0 measures the asset and gets a result."""
     from .trainer import FrameTimes, train
+    from .working_set import TrainingFrames
 
     frames = list(seq.frames)
     if len(frames) < 2:
@@ -257,38 +309,42 @@ def compress_sequence(seq, settings: CompressSettings, progress: Callable | None
         except NeuvolError:
             raise NeuvolError(f"{seq.source}: budget of {limit} bytes is too small for {len(keys)} keyframe grids "
                               f"and this network; lower --ratio, raise --keyframe-every or use a smaller network") from None
-    scale = np.float32(hi - lo)
-    stack = (seq.data[trained].astype(np.float32) - np.float32(lo)) / scale
-    ts = _train_settings(settings)
-    times = FrameTimes(tuple(float(frames[i]) for i in trained), tuple(keys))
+    mine = trained if group is None else group.share(trained)
+    times = FrameTimes(tuple(float(frames[i]) for i in mine), tuple(keys))
+    data = TrainingFrames(len(mine), seq.dims, lambda j: seq.frame_data(mine[j]), (lo, hi), seq.dtype, times.times)
+    resident, memory = _resident_frames(data, settings, seq.source)
+    ts = _train_settings(settings, resident)
     on_epoch = _snapshots(snapshot, lambda model: build_asset(model, cfg, seq, (lo, hi), {}, keys))
-    result = train(stack, cfg, ts, progress=progress, should_stop=should_stop, times=times, on_epoch=on_epoch)
-    del stack
+    result = train(data, cfg, ts, progress=progress, should_stop=should_stop, times=times, on_epoch=on_epoch,
+                   group=group, on_phase=on_phase)
+    if group is not None and not group.leader:
+        return None
     header = {
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "source": {"name": Path(seq.source).name, "dtype": seq.data.dtype.name, "bytes": seq.nbytes,
+        "source": {"name": Path(seq.source).name, "dtype": np.dtype(seq.dtype).name, "bytes": seq.nbytes,
                    "grid": seq.grid_name, "frames": len(frames), "sha256": seq.sha256()},
         "sequence": {"frames": frames, "trained": [frames[i] for i in trained],
                      "keyframe_every": settings.keyframe_every, "train_every": settings.train_every},
         "training": {"epochs": result.epochs, "seconds": round(result.seconds, 2), "loss": settings.loss,
                      "lr": settings.lr, "sampling": settings.sampling, "seed": settings.seed,
                      "stopped": result.stopped, "samples_per_second": round(result.samples_per_second),
-                     "best_loss": result.best_loss},
+                     "best_loss": result.best_loss, "processes": 1 if group is None else group.size},
     }
     asset = build_asset(result.model, cfg, seq, (lo, hi), header, keys)
-    per_frame, total, err = [], 0.0, 0.0
+    how = "every voxel" if settings.full_evaluation else "a random subset of voxels"
+    _phase(on_phase, "evaluate", f"{len(frames)} frames, {how}")
+    q = sequence_quality(asset, frames, seq.frame_data, (lo, hi), settings.full_evaluation, settings.seed)
+    span = hi - lo
     trained_set = set(trained)
-    for i, n in enumerate(frames):
-        ref = (seq.data[i].astype(np.float32) - np.float32(lo)) / scale
-        decoded = decode_normalised(asset, time=float(n))
-        m = mse(ref, decoded)
-        total += m
-        err = max(err, max_abs_error(ref, decoded))
-        per_frame.append({"frame": n, "psnr_db": round(psnr_from_mse(m * (hi - lo) ** 2, hi - lo), 3),
-                          "trained": i in trained_set})
-    p = psnr_from_mse(total / len(frames) * (hi - lo) ** 2, hi - lo)
-    quality = {"psnr_db": round(p, 3), "max_abs_error": err * (hi - lo),
+    per_frame = [{"frame": n, "psnr_db": round(psnr_from_mse(m * span ** 2, span), 3), "trained": i in trained_set}
+                 for i, (n, m) in enumerate(zip(frames, q.frame_mse))]
+    p = psnr_from_mse(q.mse * span ** 2, span)
+    evaluation = _evaluation(q, span)
+    quality = {"psnr_db": round(p, 3), "max_abs_error": q.max_abs * span,
                "frame_psnr_db": [round(f["psnr_db"], 2) for f in per_frame]}
+    if q.samples is not None:
+        quality["evaluation"] = evaluation
     asset, blob = _seal(asset, quality, seq.nbytes, limit)
-    return CompressResult(asset, blob, p, err * (hi - lo), seq.nbytes / len(blob), seq.nbytes,
-                          result.seconds, result.epochs, result.stopped, per_frame)
+    return CompressResult(asset, blob, p, q.max_abs * span, seq.nbytes / len(blob), seq.nbytes,
+                          result.seconds, result.epochs, result.stopped, per_frame,
+                          evaluation=evaluation, memory=_memory(memory))

@@ -1,7 +1,8 @@
 """Training progress for a terminal (a one-line bar on stderr) or a program (JSON lines on stdout).
 
 The JSON-lines form is the protocol the Blender add-on reads from its training subprocess:
-{"event": "progress", ...} per epoch, then one {"event": "done", ...}.
+{"event": "phase", "phase": "scan" | "load" | "train" | "evaluate" | "save", "detail": ...} as each
+step begins, {"event": "progress", ...} per epoch, then one {"event": "done", ...}.
 """
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import json
 import sys
 from dataclasses import asdict
 
-from .trainer import Progress
+from .trainer import Phase, Progress
 
 
 def _clock(seconds: float) -> str:
@@ -22,6 +23,7 @@ class ProgressBar:
         self.stream = stream
         self.width = width
         self.tty = stream.isatty()
+        self.open_line = False
 
     def __call__(self, p: Progress) -> None:
         filled = int(round(self.width * p.fraction))
@@ -30,11 +32,18 @@ class ProgressBar:
                 f"PSNR~{p.psnr_db:5.2f} dB  {_clock(p.elapsed_s)} elapsed, ETA {_clock(p.eta_s)}")
         self.stream.write(("\r" + line) if self.tty else line + "\n")
         self.stream.flush()
+        self.open_line = self.tty
+
+    def phase(self, p: Phase) -> None:
+        self.close()
+        self.stream.write(f"neuvol: {p.phase}" + (f": {p.detail}" if p.detail else "") + "\n")
+        self.stream.flush()
 
     def close(self) -> None:
-        if self.tty:
+        if self.open_line:
             self.stream.write("\n")
             self.stream.flush()
+            self.open_line = False
 
 
 class JsonLines:
@@ -43,6 +52,9 @@ class JsonLines:
 
     def __call__(self, p: Progress) -> None:
         self.emit({"event": "progress", **asdict(p)})
+
+    def phase(self, p: Phase) -> None:
+        self.emit({"event": "phase", **asdict(p)})
 
     def emit(self, record: dict) -> None:
         self.stream.write(json.dumps(record) + "\n")

@@ -51,7 +51,19 @@ def coarse_cells(dims: tuple[int, int, int], target: int = 64) -> tuple[int, int
     return (min(z, target), min(y, target), min(x, target))
 
 
-def density_weights(volume: torch.Tensor, cells: tuple[int, int, int]) -> torch.Tensor:
-    """Mean normalised density per coarse cell of a (Z, Y, X) tensor."""
-    pooled = torch.nn.functional.adaptive_avg_pool3d(volume[None, None], cells)
-    return pooled[0, 0]
+def density_weights(volume: torch.Tensor, cells: tuple[int, int, int],
+                    value_range: tuple[float, float] = (0.0, 1.0)) -> torch.Tensor:
+    """Mean normalised density per coarse cell of a (Z, Y, X) tensor, or of the frames of a
+    (T, Z, Y, X) one, in any dtype. One row of cells at a time, so a large uint8 volume is never
+    converted to float32 whole (pooling is separable: z first, then y and x)."""
+    v = volume if volume.dim() == 4 else volume[None]
+    z = v.shape[1]
+    cz = cells[0]
+    rows = []
+    for i in range(cz):
+        a, b = (i * z) // cz, -((-(i + 1) * z) // cz)  # adaptive pooling's window along z
+        slab = v[:, a:b].float().mean(dim=(0, 1))
+        rows.append(torch.nn.functional.adaptive_avg_pool2d(slab[None, None], cells[1:])[0, 0])
+    pooled = torch.stack(rows)
+    lo, hi = value_range
+    return pooled if (lo, hi) == (0.0, 1.0) else (pooled - lo) / (hi - lo)

@@ -260,16 +260,28 @@ class VolumeSequence:
     def normalised_to_world(self) -> np.ndarray:
         return Volume(self.data[0], self.index_to_world).normalised_to_world()
 
+    @property
+    def dtype(self) -> np.dtype:
+        return self.data.dtype
+
+    def frame_data(self, i: int) -> np.ndarray:
+        """Frame i of the list, (Z, Y, X) in the source dtype (what `StreamedSequence` reads on demand)."""
+        return self.data[i]
+
     def sha256(self) -> str:
-        """Digest over the frames' file digests, in frame order."""
-        outer = hashlib.sha256()
-        for p in self.paths:
-            h = hashlib.sha256()
-            with open(p, "rb") as f:
-                for block in iter(lambda: f.read(1 << 20), b""):
-                    h.update(block)
-            outer.update(h.digest())
-        return outer.hexdigest()
+        return frames_digest(self.paths)
+
+
+def frames_digest(paths: Seq[Path]) -> str:
+    """Digest over the frames' file digests, in frame order."""
+    outer = hashlib.sha256()
+    for p in paths:
+        h = hashlib.sha256()
+        with open(p, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        outer.update(h.digest())
+    return outer.hexdigest()
 
 
 def read_sequence(
@@ -324,10 +336,26 @@ def read_sequence(
                           [v.nbytes for v in vols], sources)
 
 
+@dataclass(frozen=True)
+class FrameRecord:
+    """What a scan learns about one frame without keeping its voxels."""
+
+    frame: int
+    path: Path
+    source: Path  # the file it was read from (a hand-over .npz names its original)
+    dims: tuple[int, int, int]
+    index_to_world: np.ndarray
+    nbytes: int
+    value_range: tuple[float, float]
+    dtype: np.dtype
+    grid_name: str
+
+
 @dataclass
 class SequenceBox:
     """Where a sequence's frames lie and what they weigh, without their voxels: what an importer
-    needs to place a sequence (and report its size) before anything is trained.
+    needs to place a sequence (and report its size) before anything is trained, and what
+    training streams frames from (`frame_data` reads one frame on demand).
 
     Same frames, dims, index_to_world, grid name and frame_bytes as `read_sequence` gives.
     """
@@ -339,13 +367,85 @@ class SequenceBox:
     grid_name: str
     dtype: np.dtype
     frame_bytes: list[int]
+    records: list[FrameRecord] = field(default_factory=list)
+    offsets: list[np.ndarray] = field(default_factory=list)
+    read_options: dict = field(default_factory=dict)
 
     @property
     def nbytes(self) -> int:
         return int(sum(self.frame_bytes))
 
+    @property
+    def paths(self) -> list[Path]:
+        return [r.source for r in self.records]
+
+    def value_range(self) -> tuple[float, float]:
+        """(min, max) over every frame, from the scan."""
+        return (min(r.value_range[0] for r in self.records), max(r.value_range[1] for r in self.records))
+
     def normalised_to_world(self) -> np.ndarray:
         return normalised_to_world(self.dims, self.index_to_world)
+
+    def frame_data(self, i: int) -> np.ndarray:
+        """Frame i of the list read again and placed in the box: (Z, Y, X) in the source dtype,
+        0 outside the frame's own box."""
+        r = self.records[i]
+        v = _read_frame(r.frame, r.path, **self.read_options)
+        x, y, z = self.dims
+        if min(v.dims) == 0:
+            return np.zeros((z, y, x), dtype=self.dtype)
+        if v.dims == self.dims and not self.offsets[i].any():
+            return np.ascontiguousarray(v.data)
+        data = np.zeros((z, y, x), dtype=self.dtype)
+        (ox, oy, oz), (vx, vy, vz) = self.offsets[i], v.dims
+        data[oz:oz + vz, oy:oy + vy, ox:ox + vx] = v.data
+        return data
+
+    def sha256(self) -> str:
+        return frames_digest(self.paths)
+
+
+def scan_frames(
+    listed: Seq[tuple[int, Path]],
+    *,
+    shape: Seq[int] | None = None,
+    dtype: str | np.dtype | None = None,
+    byteorder: str = "little",
+    grid: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[FrameRecord]:
+    """One record per (frame, path), reading one frame at a time: the part of a scan that
+    distributed training splits between processes (each scans its share, records are gathered)."""
+    records = []
+    for n, path in listed:
+        v = _read_frame(n, path, shape, dtype, byteorder, grid)
+        lo, hi = v.value_range() if v.data.size else (0.0, 0.0)
+        records.append(FrameRecord(n, path, Path(v.source), v.dims, np.asarray(v.index_to_world, dtype=np.float64),
+                                   v.nbytes, (lo, hi), v.data.dtype, v.grid_name))
+        del v
+        if progress is not None:
+            progress(len(records), len(listed))
+    return records
+
+
+def box_from_records(records: Seq[FrameRecord], name: str, read_options: dict | None = None) -> SequenceBox:
+    """The union box of scanned frames (as `read_sequence` would place them)."""
+    first = records[0]
+    for r in records[1:]:
+        if r.dtype != first.dtype:
+            raise NeuvolError(f"{r.source}: voxel type {r.dtype} differs from frame {first.frame}'s {first.dtype}")
+    ref = first.index_to_world
+    offsets = [_record_offset(ref, r, first.frame) for r in records]
+    box_dims, to_world, offsets = _union_box(ref, offsets, [r.dims for r in records], name)
+    sources = [r.source for r in records]
+    if len(sources) > 1 and sources != [r.path for r in records]:
+        name = _common_pattern(sources[0].parent, [s.name for s in sources], name).text()
+    return SequenceBox([r.frame for r in records], box_dims, to_world, name, first.grid_name, first.dtype,
+                       [r.nbytes for r in records], list(records), offsets, dict(read_options or {}))
+
+
+def _record_offset(ref: np.ndarray, r: FrameRecord, ref_frame: int) -> np.ndarray:
+    return _lattice_offset(ref, Volume(np.zeros((0, 0, 0)), r.index_to_world, str(r.source)), r.frame, ref_frame)
 
 
 def scan_sequence(
@@ -357,30 +457,25 @@ def scan_sequence(
     byteorder: str = "little",
     grid: str | None = None,
     progress: Callable[[int, int], None] | None = None,
+    group=None,
 ) -> SequenceBox:
     """The box `read_sequence` puts these frames in, reading one frame at a time, so that a long
-    cache is never held in memory whole (Blender imports it before a training process reads it).
-    progress(frames read, frames) is called after each frame (and may raise to stop the scan)."""
+    cache is never held in memory whole (Blender imports it before a training process reads it;
+    compress streams frames from it). progress(frames read, frames) is called after each frame
+    (and may raise to stop the scan). `group` (core/distributed.Group): each process scans its
+    share of the frames and all get every record."""
     pattern, listed = find_frames(source, frames)
     name = str(source) if Path(source).is_dir() else pattern.text()
-    first = _read_frame(*listed[0], shape, dtype, byteorder, grid)
-    if progress is not None:
-        progress(1, len(listed))
-    ref = np.asarray(first.index_to_world, dtype=np.float64)
-    offsets, dims, nbytes = [np.zeros(3, dtype=np.int64)], [first.dims], [first.nbytes]
-    for n, path in listed[1:]:
-        v = _read_frame(n, path, shape, dtype, byteorder, grid)
-        _check_dtype(v, listed[0][0], first.data.dtype)
-        offsets.append(_lattice_offset(ref, v, n, listed[0][0]))
-        dims.append(v.dims)
-        nbytes.append(v.nbytes)
-        if progress is not None:
-            progress(len(dims), len(listed))
-    box_dims, to_world, _ = _union_box(ref, offsets, dims, name)
-    return SequenceBox([n for n, _ in listed], box_dims, to_world, name, first.grid_name, first.data.dtype, nbytes)
+    options = {"shape": shape, "dtype": dtype, "byteorder": byteorder, "grid": grid}
+    if group is None:
+        records = scan_frames(listed, progress=progress, **options)
+    else:
+        mine = scan_frames(group.share(listed), progress=progress, **options)
+        records = sorted((r for part in group.gather(mine) for r in part), key=lambda r: r.frame)
+    return box_from_records(records, name, options)
 
 
-def _read_frame(n: int, path: Path, shape, dtype, byteorder: str, grid: str | None) -> Volume:
+def _read_frame(n: int, path: Path, shape=None, dtype=None, byteorder: str = "little", grid: str | None = None) -> Volume:
     """A frame; an empty VDB frame (a smoke cache before its emitter starts) is 0x0x0, which the
     union box skips and the sequence holds as zeros."""
     try:

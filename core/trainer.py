@@ -24,6 +24,7 @@ from .config import NetworkConfig
 from .errors import NeuvolError
 from .model import FVSRN, trilinear_corners
 from .sampling import CellSampler, coarse_cells, density_weights
+from .working_set import TrainingFrames, WorkingSet
 
 LOSSES = ("l1", "l2")
 SAMPLINGS = ("uniform", "density", "adaptive")
@@ -45,6 +46,7 @@ class TrainSettings:
     seed: int = 0
     device: str = "auto"
     threads: int | None = None
+    resident_frames: int | None = None  # sequences: frames held at once (None: all); core/working_set.py
 
     def __post_init__(self) -> None:
         if self.loss not in LOSSES:
@@ -74,6 +76,15 @@ class Progress:
 
 
 @dataclass
+class Phase:
+    """A step of a compress run other than training (scan, load, evaluate, save), for progress
+    displays: training alone is what --time-limit bounds."""
+
+    phase: str
+    detail: str = ""
+
+
+@dataclass
 class TrainResult:
     model: FVSRN
     epochs: int
@@ -93,14 +104,18 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def reference_at(volume: torch.Tensor, u: torch.Tensor, frame: torch.Tensor | None = None) -> torch.Tensor:
+def reference_at(volume: torch.Tensor, u: torch.Tensor, frame: torch.Tensor | None = None,
+                 value_range: tuple[float, float] = (0.0, 1.0)) -> torch.Tensor:
     """Trilinear interpolation of a (Z, Y, X) volume at u with the voxel-centre convention; of
-    frame `frame[n]` of a (T, Z, Y, X) stack for sample n when frames are given."""
+    frame `frame[n]` of a (T, Z, Y, X) stack for sample n when frames are given. The volume may
+    be in its source dtype: the interpolated value is normalised by `value_range`."""
     z, y, x = volume.shape[-3:]
     idx, w = trilinear_corners(u, (x, y, z))
     if frame is not None:
         idx = idx + (frame * (x * y * z))[:, None]
-    return (volume.reshape(-1)[idx] * w).sum(1)
+    r = (volume.reshape(-1)[idx].float() * w).sum(1)
+    lo, hi = value_range
+    return r if (lo, hi) == (0.0, 1.0) else (r - lo) * (1.0 / (hi - lo))
 
 
 @dataclass(frozen=True)
@@ -137,86 +152,138 @@ def _lr_at(s: TrainSettings, fraction: float) -> float:
 
 
 def train(
-    normalised: np.ndarray,
+    data: np.ndarray | TrainingFrames,
     cfg: NetworkConfig,
     settings: TrainSettings,
     progress: Callable[[Progress], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
     times: FrameTimes | None = None,
     on_epoch: Callable[[torch.nn.Module, int], None] | None = None,
+    group=None,
+    clock: Callable[[], float] = time.perf_counter,
+    on_phase: Callable[[Phase], None] | None = None,
 ) -> TrainResult:
     """Fit a network to a normalised (Z, Y, X) float32 volume in [0, 1], or, with `times`, to a
-    (T, Z, Y, X) stack of frames with one latent grid per keyframe. `on_epoch(model, epoch)`
-    sees the model as it is after each epoch (training snapshots)."""
+    (T, Z, Y, X) stack of frames with one latent grid per keyframe; or to `TrainingFrames`
+    (frames in their source dtype, loaded on demand, `settings.resident_frames` at a time).
+    `on_epoch(model, epoch)` sees the model as it is after each epoch (training snapshots).
+    `group` (core/distributed.Group): this process trains one share of a data-parallel run.
+    `clock`: seconds for the time limit (tests pass a fake one). `on_phase` hears "load" while a
+    sequence's working set is read and "train" when training begins."""
     s = settings
     torch.manual_seed(s.seed)
-    torch.set_num_threads(s.threads or len(os.sched_getaffinity(0)))
+    cores = len(os.sched_getaffinity(0))
+    if group is not None:  # the processes on this machine share its cores
+        cores = max(1, cores // int(os.environ.get("LOCAL_WORLD_SIZE", group.size)))
+    torch.set_num_threads(s.threads or cores)
     device = resolve_device(s.device)
-    gen = torch.Generator().manual_seed(s.seed)
-    vol = torch.from_numpy(np.ascontiguousarray(normalised, dtype=np.float32))
-    if (vol.dim() == 4) != (times is not None) or (times is not None and len(times.times) != vol.shape[0]):
-        raise ValueError("a (T, Z, Y, X) stack needs FrameTimes with T times; a (Z, Y, X) volume none")
-    vol_dev = vol.to(device)
-    z, y, x = vol.shape[-3:]
-    frames = vol.shape[0] if times is not None else 1
+    # Each rank draws its own positions; rank 0's stream is a lone process's.
+    gen = torch.Generator().manual_seed(s.seed + 7919 * (group.rank if group is not None else 0))
+    if not isinstance(data, TrainingFrames):
+        if (np.ndim(data) == 4) != (times is not None) or (times is not None and len(times.times) != len(data)):
+            raise ValueError("a (T, Z, Y, X) stack needs FrameTimes with T times; a (Z, Y, X) volume none")
+        data = TrainingFrames.from_array(np.asarray(data, dtype=np.float32), times=times and times.times)
+    elif (data.times is None) != (times is None):
+        raise ValueError("TrainingFrames of a sequence need FrameTimes, a single volume none")
+    x, y, z = data.dims
+    frames = data.count if times is not None else 1
+    resident = min(s.resident_frames or data.count, data.count)
+    if on_phase is not None and data.count > 1:
+        on_phase(Phase("load", f"{resident} of {data.count} training frames resident"))
+    working = WorkingSet(data, resident, s.seed, device)
+    if on_phase is not None:
+        on_phase(Phase("train"))
+    try:
+        return _fit(working, data.value_range, cfg, s, device, gen, (x, y, z), frames, times,
+                    progress, should_stop, on_epoch, group, clock)
+    finally:
+        working.close()
+
+
+def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings, device, gen, dims, frames: int,
+         times: FrameTimes | None, progress, should_stop, on_epoch, group, clock) -> TrainResult:
+    x, y, z = dims
+    vol_dev = working.data if times is not None else working.data[0]
     model = FVSRN(cfg, len(times.keyframes) if times is not None else 1).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=s.lr)
+    ranks = 1
+    if group is not None:
+        group.broadcast_parameters(model)
+        ranks = group.size
+        if times is not None:  # each rank holds its share: epochs are sized by all frames
+            frames = int(group.sum_(torch.tensor([frames]))[0])
+    params = list(model.parameters())
+    opt = torch.optim.Adam(params, lr=s.lr)
     # Epochs are kept short so progress, the best-model check and cancelling stay responsive.
     per_epoch = s.samples_per_epoch or int(np.clip(x * y * z * frames, 2**18, 2**20))
     batch = min(s.batch_size, per_epoch)
     steps = max(1, per_epoch // batch)
+    batch = max(1, batch // ranks)  # per rank: a step sees what one process's step would
     cells = coarse_cells((x, y, z))
     sampler = CellSampler(cells, gen)
     if s.sampling == "density":
-        sampler.set_weights(density_weights(vol.mean(0) if times is not None else vol, cells))
-    draw = _Draws(sampler, gen, device, times, cfg.time_encoding, frames)
+        sampler.set_weights(density_weights(vol_dev, cells, value_range))
+    draw = _Draws(sampler, gen, device, times, cfg.time_encoding, working)
 
     best_state, best_loss, best_mse = None, math.inf, math.inf
     history: list[float] = []
-    t0 = time.perf_counter()
+    t0 = clock()
     stopped, epoch, samples = "epochs", 0, 0
 
     def fraction_done(epoch_progress: float) -> float:
-        by_time = (time.perf_counter() - t0) / s.time_limit if s.time_limit else 0.0
+        by_time = (clock() - t0) / s.time_limit if s.time_limit else 0.0
         return min(1.0, max(epoch_progress / s.epochs, by_time))
+
+    def out_of_time() -> bool:
+        return s.time_limit is not None and clock() - t0 >= s.time_limit
+
+    def before_step(epoch_progress: float) -> tuple[str | None, float]:
+        """Whether to stop, and the schedule's position: agreed by all ranks (rank 0's clock)."""
+        stop = "cancelled" if should_stop is not None and should_stop() else "time limit" if out_of_time() else None
+        frac = fraction_done(epoch_progress)
+        if group is None:
+            return stop, frac
+        flags = group.sum_(torch.tensor([stop == "cancelled", stop == "time limit", frac if group.leader else 0.0],
+                                        dtype=torch.float64))
+        return ("cancelled" if flags[0] > 0 else "time limit" if flags[1] > 0 else None), float(flags[2])
 
     for epoch in range(1, s.epochs + 1):
         if s.sampling == "adaptive" and epoch > 1 and (epoch - 1) % s.resample_every == 0:
-            sampler.set_weights(_error_grid(model, vol_dev, cells, gen, device, draw))
+            sampler.set_weights(_error_grid(model, vol_dev, cells, gen, device, draw, value_range))
             # Losses under the new distribution are not comparable with earlier ones: pick the
             # best model among epochs sampled the same way.
             best_loss = math.inf
         total, total_mse, done = 0.0, 0.0, 0
         model.train()
         for step in range(steps):
-            if should_stop is not None and should_stop():
-                stopped = "cancelled"
+            stop, frac = before_step(epoch - 1 + step / steps)
+            if stop is not None:
+                stopped = stop
                 break
-            if s.time_limit is not None and time.perf_counter() - t0 >= s.time_limit:
-                stopped = "time limit"
-                break
-            lr = _lr_at(s, fraction_done(epoch - 1 + step / steps))
+            lr = _lr_at(s, frac)
             for g in opt.param_groups:
                 g["lr"] = lr
             u, frame = draw.positions(batch)
-            diff = draw.predict(model, u, frame) - reference_at(vol_dev, u, frame)
+            diff = draw.predict(model, u, frame) - reference_at(vol_dev, u, frame, value_range)
             loss = diff.abs().mean() if s.loss == "l1" else (diff * diff).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            step_loss, step_mse = float(loss.detach()), float((diff.detach() ** 2).mean())
+            if group is not None:
+                step_loss, step_mse = group.average_gradients(params, step_loss, step_mse)
             opt.step()
-            total += float(loss.detach())
-            total_mse += float((diff.detach() ** 2).mean())
+            total += step_loss
+            total_mse += step_mse
             done += 1
         if done == 0:  # stopped before this epoch trained anything
             epoch -= 1
             break
-        samples += done * batch
+        samples += done * batch * ranks
         ep_loss, ep_mse = total / done, total_mse / done
         history.append(ep_loss)
         if ep_loss < best_loss:
             best_loss, best_mse = ep_loss, ep_mse
             best_state = copy.deepcopy(model.state_dict())
-        elapsed = time.perf_counter() - t0
+        elapsed = clock() - t0
         frac = fraction_done(epoch)
         if progress is not None:
             eta = elapsed / max(frac, 1e-9) * (1 - frac)
@@ -226,9 +293,13 @@ def train(
             on_epoch(model, epoch)
         if stopped != "epochs":
             break
+        if working.rotating and not out_of_time():
+            working.rotate()
+            if s.sampling == "density":
+                sampler.set_weights(density_weights(vol_dev, cells, value_range))
     if best_state is not None:
         model.load_state_dict(best_state)
-    seconds = time.perf_counter() - t0
+    seconds = clock() - t0
     model.eval()
     return TrainResult(model.cpu(), epoch, seconds, best_loss, _psnr(best_mse),
                        samples / max(seconds, 1e-9), stopped, history)
@@ -244,17 +315,19 @@ class _Draws:
     frames, so its random stream (and result for a seed) is what it always was."""
 
     def __init__(self, sampler: CellSampler, gen: torch.Generator, device, times: FrameTimes | None,
-                 time_encoding: str, frames: int):
-        self.sampler, self.gen, self.device, self.frames = sampler, gen, device, frames
+                 time_encoding: str, working: WorkingSet):
+        self.sampler, self.gen, self.device, self.working = sampler, gen, device, working
         self.keys = None
         if times is not None:
             self.keys = tuple(k.to(device) for k in times.keys(time_encoding))
             self.direct = time_encoding == "direct"
 
     def frames_for(self, n: int) -> torch.Tensor | None:
+        """A working-set slot per sample (the reference's frame index); `predict` looks up which
+        training frame sits in it."""
         if self.keys is None:
             return None
-        return torch.randint(self.frames, (n,), generator=self.gen).to(self.device)
+        return torch.randint(self.working.slots, (n,), generator=self.gen).to(self.device)
 
     def positions(self, n: int) -> tuple[torch.Tensor, torch.Tensor | None]:
         u = self.sampler.draw(n).to(self.device)
@@ -263,12 +336,13 @@ class _Draws:
     def predict(self, model: FVSRN, u: torch.Tensor, frame: torch.Tensor | None) -> torch.Tensor:
         if frame is None:
             return model(u)
-        key, wkey, tn = (k[frame] for k in self.keys)
+        which = self.working.resident.to(self.device)[frame] if self.working.rotating else frame
+        key, wkey, tn = (k[which] for k in self.keys)
         return model(u, tn if self.direct else None, key, wkey)
 
 
 @torch.no_grad()
-def _error_grid(model: FVSRN, vol: torch.Tensor, cells, gen, device, draw: _Draws) -> torch.Tensor:
+def _error_grid(model: FVSRN, vol: torch.Tensor, cells, gen, device, draw: _Draws, value_range) -> torch.Tensor:
     """Mean |error| per coarse cell from 8 random positions per cell (paper sec. 5.4); for a
     sequence each position in a random training frame."""
     cz, cy, cx = cells
@@ -281,5 +355,5 @@ def _error_grid(model: FVSRN, vol: torch.Tensor, cells, gen, device, draw: _Draw
     for i in range(0, u.shape[0], 1 << 18):
         uu = u[i:i + (1 << 18)]
         ff = draw.frames_for(uu.shape[0])
-        err[i:i + (1 << 18)] = (draw.predict(model, uu, ff) - reference_at(vol, uu, ff)).abs()
+        err[i:i + (1 << 18)] = (draw.predict(model, uu, ff) - reference_at(vol, uu, ff, value_range)).abs()
     return err.cpu().reshape(n, 8).mean(1).reshape(cz, cy, cx)

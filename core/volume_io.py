@@ -192,8 +192,10 @@ def _read_raw(p: Path, shape: Sequence[int] | None, dtype: str | np.dtype | None
     if actual != expected:
         raise NeuvolError(f"{p}: file size does not match {_dims_text(dims)} {source.name}: "
                           f"expected {expected} bytes, the file has {actual}")
-    data = np.fromfile(p, dtype=file_dtype).reshape(dims[2], dims[1], dims[0])
-    return data.astype(source, copy=False)
+    # Mapped, not read: a 1024^3 scan costs page cache, not a private copy, and training reads it
+    # in place (copy-on-write, so a caller writing into the array never touches the file).
+    data = np.memmap(p, dtype=file_dtype, mode="c", shape=(dims[2], dims[1], dims[0]))
+    return data if file_dtype == source else data.astype(source)
 
 
 def _check_dims(p: Path, shape: Sequence[int]) -> tuple[int, int, int]:
@@ -205,7 +207,7 @@ def _check_dims(p: Path, shape: Sequence[int]) -> tuple[int, int, int]:
 
 def _read_npy(p: Path) -> np.ndarray:
     try:
-        data = np.load(p, allow_pickle=False)
+        data = np.load(p, allow_pickle=False, mmap_mode="c")  # mapped, as .raw is
     except ValueError as exc:
         reason = "holds Python objects, which are not loaded" if "pickle" in str(exc) else \
             f"truncated or not a valid .npy file ({_one_line(exc)})"
@@ -275,9 +277,10 @@ def _scale_matrix(p: Path, voxel_size: float | Sequence[float] | None) -> np.nda
 def _check_finite(p: Path, data: np.ndarray) -> None:
     if data.dtype.kind != "f":
         return
-    bad = data.size - int(np.count_nonzero(np.isfinite(data)))
+    slabs = [data[z:z + 16] for z in range(0, data.shape[0], 16)]  # no full-size mask of a large scan
+    bad = data.size - sum(int(np.count_nonzero(np.isfinite(s))) for s in slabs)
     if bad:
-        nan = int(np.count_nonzero(np.isnan(data)))
+        nan = sum(int(np.count_nonzero(np.isnan(s))) for s in slabs)
         raise NeuvolError(f"{p}: {bad} of {data.size} values are not finite ({nan} NaN, {bad - nan} Inf)")
 
 

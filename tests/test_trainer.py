@@ -1,7 +1,6 @@
 """Training on real data: it learns, it is deterministic, it stops when told, and it is worth
 more than a grid of the same bytes."""
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -54,13 +53,36 @@ def test_same_seed_same_asset(neghip):
     assert not np.array_equal(a.asset.grids[0].q, c.asset.grids[0].q)
 
 
+class FakeClock:
+    """Seconds that pass only when the trainer looks at the clock, so a time-limit test measures
+    the trainer's bookkeeping, not how busy a shared 2-core machine is."""
+
+    def __init__(self, tick: float):
+        self.now, self.tick, self.reads = 0.0, tick, 0
+
+    def __call__(self) -> float:
+        self.now += self.tick
+        self.reads += 1
+        return self.now
+
+
 def test_time_limit_stops_on_time_and_keeps_the_best(neghip):
     data = (neghip.data.astype(np.float32) / 255.0)
-    t = time.perf_counter()
-    r = train(data, NetworkConfig(latent_res=(8, 8, 8)), TrainSettings(epochs=10**6, time_limit=3.0))
-    assert time.perf_counter() - t < 3.0 + 2.0  # one step of slack plus setup
-    assert r.stopped == "time limit" and r.epochs >= 1
-    assert r.best_loss == min(r.history)
+    runs = []
+    for _ in range(2):
+        clock = FakeClock(0.01)
+        r = train(data, NetworkConfig(latent_res=(8, 8, 8)), TrainSettings(epochs=10**6, time_limit=3.0),
+                  clock=clock)
+        runs.append(r)
+        assert r.stopped == "time limit"
+        # The limit is checked before every step: the run ends within a step of it (a step reads
+        # the clock twice, the end of an epoch and of the run a few more times), not after the
+        # epoch or a final pass.
+        assert 3.0 <= r.seconds <= 3.0 + 8 * clock.tick
+        assert r.best_loss == min(r.history)
+    # ~150 steps of 17 per epoch: the epoch count follows the clock alone, identically each time.
+    assert runs[0].epochs == runs[1].epochs and 6 <= runs[0].epochs <= 10
+    assert runs[0].history == runs[1].history
 
 
 def test_cancel_flag_and_progress(neghip):

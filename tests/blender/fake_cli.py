@@ -64,6 +64,8 @@ def main():
     trained = sorted(set(frames[::args.train_every]) | set(keys))
     sequence = {"frames": len(frames), "keyframes": keys} if args.frames else {}
     done_epochs = 0
+    for phase in ("load", "train"):  # as core/trainer.Phase reaches --progress jsonl
+        print(json.dumps({"event": "phase", "phase": phase, "detail": ""}), flush=True)
     for epoch in range(1, args.epochs + 1):
         if stop:
             break
@@ -76,6 +78,8 @@ def main():
                           "psnr_db": 20.0 + epoch, "elapsed_s": epoch * args.delay,
                           "eta_s": (args.epochs - epoch) * args.delay, "fraction": epoch / args.epochs,
                           "frames": len(trained)}), flush=True)
+    for phase in ("evaluate", "save"):
+        print(json.dumps({"event": "phase", "phase": phase, "detail": ""}), flush=True)
     with open(args.output, "wb") as f:
         f.write(b"fake asset")
     if snapshot and os.path.exists(snapshot):

@@ -12,7 +12,7 @@ import pytest
 
 from support.blender import FAKE_CLI
 from neuvol.addon.background import JobError
-from neuvol.addon.training import (TrainingJob, cli_command, compress_args, format_progress,
+from neuvol.addon.training import (TrainingJob, cli_command, compress_args, format_phase, format_progress,
                                    parse_event)
 
 
@@ -31,6 +31,16 @@ def test_parse_event_keeps_json_events_and_ignores_other_lines():
 def test_format_progress_shows_epoch_psnr_and_eta():
     text = format_progress({"event": "progress", "epoch": 3, "epochs": 40, "psnr_db": 31.24, "eta_s": 75})
     assert text == "epoch 3/40 · 31.2 dB · ETA 1 min 15 s"
+
+
+def test_phases_other_than_training_show_in_the_status_line():
+    """Scan, load, evaluate and save have no epochs: the status says what the child is doing."""
+    assert format_phase({"event": "phase", "phase": "scan"}) == "reading the frames…"
+    assert format_phase({"event": "phase", "phase": "evaluate"}) == "measuring quality…"
+    job = TrainingJob([])
+    job._apply({"event": "progress", "epoch": 2, "epochs": 4, "fraction": 0.5})
+    job._apply({"event": "phase", "phase": "evaluate", "detail": "60 frames"})
+    assert job.status == "measuring quality…" and job.fraction == 0.5
 
 
 def test_compress_args_follow_the_cli():
