@@ -41,13 +41,19 @@ def brick_grid_bytes(dims: tuple[int, int, int], brick: int = DEFAULT_BRICK) -> 
 
 def dilate(v: np.ndarray, op) -> np.ndarray:
     """3x3x3 min or max (or logical or) filter with edge clamping, one axis at a time (numpy only, so Blender's
-    Python needs no scipy)."""
+    Python needs no scipy). In place on one copy per axis: a 1024^3 decode passes through here a
+    slab at a time, and padded copies cost more than the filter."""
     out = v
     for axis in range(3):
-        p = np.pad(out, [(1, 1) if a == axis else (0, 0) for a in range(3)], mode="edge")
         n = out.shape[axis]
-        take = lambda start: np.take(p, np.arange(start, start + n), axis=axis)
-        out = op(op(take(0), take(1)), take(2))
+        if n == 1:
+            continue
+        head = tuple(slice(0, n - 1) if a == axis else slice(None) for a in range(3))
+        tail = tuple(slice(1, n) if a == axis else slice(None) for a in range(3))
+        res = out.copy()
+        op(res[head], out[tail], out=res[head])  # res[i] = op(v[i], v[i + 1]); the last keeps v[n - 1]
+        op(res[tail], out[head], out=res[tail])  # res[i] = op(res[i], v[i - 1]); the first keeps its two
+        out = res
     return out
 
 
@@ -64,27 +70,38 @@ def compute_brick_grid(values: np.ndarray, brick: int = DEFAULT_BRICK, margin: f
 def brick_grid_from_slabs(read: Callable[[int, int], np.ndarray], dims: tuple[int, int, int],
                           brick: int = DEFAULT_BRICK, margin: float = 0.0) -> BrickGrid:
     """`compute_brick_grid` of a field read in z-slabs, `read(a, b)` giving voxels z in [a, b),
-    in increasing order (a slab's first and last slices are re-read as the next one's border):
-    a 1024^3 field is decoded a few million voxels at a time, never whole."""
+    each slice once and in order: a 1024^3 field is decoded a few million voxels at a time and
+    never held whole; a brick row's ranges are gathered slice by slice (the z part of the
+    3x3x3 filter looks one slice back and one ahead)."""
     x, y, z = dims
     shape = brick_grid_shape(dims, brick)
     bz, by, bx = shape
     q = np.empty(shape + (2,), dtype=np.uint8)
-    rows = max(1, (1 << 22) // (brick * x * y))  # brick rows per slab: ~4M voxels
-    for r0 in range(0, bz, rows):
-        r1 = min(bz, r0 + rows)
-        a, b = r0 * brick, min(z, r1 * brick)
-        ha, hb = max(0, a - 1), min(z, b + 1)
-        v = np.asarray(read(ha, hb), dtype=np.float32)
-        # Dilate by one voxel so each brick covers the samples trilinear filtering mixes into it.
-        vmin = dilate(v, np.minimum)[a - ha:b - ha]
-        vmax = dilate(v, np.maximum)[a - ha:b - ha]
-        pad = [(0, (r1 - r0) * brick - (b - a)), (0, by * brick - y), (0, bx * brick - x)]
-        vmin = np.pad(vmin, pad, mode="edge")
-        vmax = np.pad(vmax, pad, mode="edge")
-        n = r1 - r0
-        lo = vmin.reshape(n, brick, by, brick, bx, brick).min(axis=(1, 3, 5))
-        hi = vmax.reshape(n, brick, by, brick, bx, brick).max(axis=(1, 3, 5))
-        q[r0:r1, ..., 0] = np.clip(np.floor((lo - margin) * 255.0), 0, 255)
-        q[r0:r1, ..., 1] = np.clip(np.ceil((hi + margin) * 255.0), 0, 255)
+    pad = [(0, by * brick - y), (0, bx * brick - x)]
+    row = {"lo": None, "hi": None}
+
+    def finish(k: int, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Slice k's filtered range joins its brick row; the row is written at its last slice."""
+        row["lo"] = lo if row["lo"] is None else np.minimum(row["lo"], lo)
+        row["hi"] = hi if row["hi"] is None else np.maximum(row["hi"], hi)
+        if k % brick == brick - 1 or k == z - 1:
+            a = np.pad(row["lo"], pad, mode="edge").reshape(by, brick, bx, brick).min(axis=(1, 3))
+            b = np.pad(row["hi"], pad, mode="edge").reshape(by, brick, bx, brick).max(axis=(1, 3))
+            q[k // brick, ..., 0] = np.clip(np.floor((a - margin) * 255.0), 0, 255)
+            q[k // brick, ..., 1] = np.clip(np.ceil((b + margin) * 255.0), 0, 255)
+            row["lo"] = row["hi"] = None
+
+    prev = cur = None  # slices k - 1 and k, filtered in y and x; k is finished when k + 1 arrives
+    k = -1
+    step = max(1, (1 << 21) // (x * y))  # ~2M voxels a read
+    for c in range(0, z, step):
+        for s in np.asarray(read(c, min(z, c + step)), dtype=np.float32):
+            nxt = (dilate(s[None], np.minimum)[0], dilate(s[None], np.maximum)[0])
+            if cur is not None:
+                before = prev if prev is not None else cur
+                finish(k, np.minimum(np.minimum(before[0], cur[0]), nxt[0]),
+                       np.maximum(np.maximum(before[1], cur[1]), nxt[1]))
+            prev, cur, k = cur, nxt, k + 1
+    before = prev if prev is not None else cur
+    finish(k, np.minimum(before[0], cur[0]), np.maximum(before[1], cur[1]))
     return BrickGrid(q, brick)

@@ -26,7 +26,7 @@ NETWORK_BRICK_MARGIN = 4.0 / 255.0
 from .budget import HEADER_RESERVE, choose_brick, fit_latent_res
 from .config import NetworkConfig
 from .errors import NeuvolError
-from .memory import STEP_ALLOWANCE, default_limit, mib, peak_resident_bytes, resident_bytes
+from .memory import STEP_ALLOWANCE, default_limit, mib, network_training_bytes, peak_resident_bytes, resident_bytes
 from .metrics import psnr_from_mse
 from .quality import Quality, sequence_quality, volume_quality
 from .volume import Volume
@@ -145,20 +145,23 @@ def _train_settings(settings: CompressSettings, resident_frames: int | None = No
                          resident_frames=resident_frames)
 
 
-def _resident_frames(frames, settings: CompressSettings, source: str) -> tuple[int, dict]:
-    """How many training frames fit the memory limit beside what the process already holds."""
+def _resident_frames(frames, settings: CompressSettings, source: str, cfg: NetworkConfig,
+                     keyframes: int = 1) -> tuple[int, dict]:
+    """How many training frames fit the memory limit beside what the process already holds and
+    the network's training state (a large budget is a large latent grid)."""
     from .working_set import memory_for
 
     limit = settings.memory_limit or default_limit()
-    spare = limit - resident_bytes() - STEP_ALLOWANCE
+    spare = limit - resident_bytes() - STEP_ALLOWANCE - network_training_bytes(cfg, keyframes)
     slots = frames.count
     while slots > 1 and memory_for(frames, slots) > spare:
         slots = max(1, min(slots - 1, int(spare / (1.25 * frames.frame_bytes))))
     need = memory_for(frames, max(slots, 1))
     if need > spare:
         what = "one frame" if frames.count > 1 else "the volume"
+        took = resident_bytes() + STEP_ALLOWANCE + network_training_bytes(cfg, keyframes)
         raise NeuvolError(f"{source}: --memory-limit {mib(limit)} is too small: {what} needs {mib(need)} "
-                          f"beside the {mib(resident_bytes() + STEP_ALLOWANCE)} training itself takes")
+                          f"beside the {mib(took)} training itself takes")
     return slots, {"limit_bytes": limit, "resident_frames": slots, "training_frames": frames.count}
 
 
@@ -225,7 +228,7 @@ def compress(volume: Volume, settings: CompressSettings,
     if limit is not None:
         cfg = fit_latent_res(cfg, volume.dims, limit, brick, source=volume.source)
     frames = TrainingFrames(1, volume.dims, lambda _: volume.data, value_range, volume.data.dtype)
-    resident, memory = _resident_frames(frames, settings, volume.source or "volume")
+    resident, memory = _resident_frames(frames, settings, volume.source or "volume", cfg)
     ts = _train_settings(settings, resident)
     on_epoch = _snapshots(snapshot, lambda model: build_asset(model, cfg, volume, value_range, {}))
     result = train(frames, cfg, ts, progress=progress, should_stop=should_stop, on_epoch=on_epoch, group=group,
@@ -312,7 +315,7 @@ def compress_sequence(seq, settings: CompressSettings, progress: Callable | None
     mine = trained if group is None else group.share(trained)
     times = FrameTimes(tuple(float(frames[i]) for i in mine), tuple(keys))
     data = TrainingFrames(len(mine), seq.dims, lambda j: seq.frame_data(mine[j]), (lo, hi), seq.dtype, times.times)
-    resident, memory = _resident_frames(data, settings, seq.source)
+    resident, memory = _resident_frames(data, settings, seq.source, cfg, len(keys))
     ts = _train_settings(settings, resident)
     on_epoch = _snapshots(snapshot, lambda model: build_asset(model, cfg, seq, (lo, hi), {}, keys))
     result = train(data, cfg, ts, progress=progress, should_stop=should_stop, times=times, on_epoch=on_epoch,

@@ -18,9 +18,7 @@ import os
 from dataclasses import dataclass
 from typing import Sequence, TypeVar
 
-import torch
-
-T = TypeVar("T")
+T = TypeVar("T")  # torch is imported only in a distributed run: a lone `neuvol compress` checks for it later
 
 
 @dataclass(frozen=True)
@@ -46,21 +44,23 @@ class Group:
         dist.all_gather_object(out, obj)
         return out
 
-    def sum_(self, t: torch.Tensor) -> torch.Tensor:
+    def sum_(self, t):
         import torch.distributed as dist
 
         dist.all_reduce(t)
         return t
 
-    def broadcast_parameters(self, model: torch.nn.Module) -> None:
+    def broadcast_parameters(self, model) -> None:
         import torch.distributed as dist
 
         for p in model.parameters():
             dist.broadcast(p.data, 0)
 
-    def average_gradients(self, params: list[torch.nn.Parameter], *extra: float) -> list[float]:
+    def average_gradients(self, params: list, *extra: float) -> list[float]:
         """Replace each gradient by the mean over ranks, in one all-reduce that also averages
         `extra` scalars (the step's loss and MSE)."""
+        import torch
+
         grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
         flat = torch.cat([g.reshape(-1) for g in grads] + [torch.tensor(extra, dtype=grads[0].dtype,
                                                                       device=grads[0].device)])
@@ -83,6 +83,7 @@ def from_environment(device: str = "auto") -> Group | None:
     """The group torchrun started this process in, joined; None when it runs alone."""
     if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
         return None
+    import torch
     import torch.distributed as dist
 
     if not dist.is_initialized():

@@ -54,5 +54,11 @@ def peak_resident_bytes() -> int:
     return peak if sys.platform == "darwin" else peak * 1024
 
 
+def network_training_bytes(cfg, keyframes: int = 1) -> int:
+    """float32 parameters, their gradients, Adam's two moments and the best epoch's copy."""
+    latent = keyframes * cfg.latent_features * cfg.latent_res[0] * cfg.latent_res[1] * cfg.latent_res[2]
+    return 5 * 4 * (cfg.parameter_count() + latent)
+
+
 def mib(n: int) -> str:
     return f"{n / (1 << 20):.0f} MiB"

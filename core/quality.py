@@ -22,6 +22,7 @@ from .evaluator import Evaluator, voxel_centres
 from .metrics import psnr_from_mse
 
 SEQUENCE_SAMPLES = 1 << 22
+CHUNK = 1 << 21  # voxel centres per evaluator call
 MIN_FRAME_SAMPLES = 1 << 14
 
 
@@ -60,16 +61,14 @@ def volume_quality(asset: Asset, source: np.ndarray, value_range: tuple[float, f
     mapped uint8 file) and the brick grid of the decoded field, from one slab-wise decode."""
     ev = Evaluator(asset)
     dims = asset.dims
-    sums = {"sse": 0.0, "max": 0.0, "done": 0}
+    sums = {"sse": 0.0, "max": 0.0}
+    x, y, _ = dims
 
     def decode(a: int, b: int) -> np.ndarray:
-        values = ev.sample(voxel_centres(dims, slice(a, b)), None).reshape(b - a, dims[1], dims[0])
-        start = max(a, sums["done"])  # border slices come twice: count each once
-        if start < b:
-            err = (values[start - a:].astype(np.float64) - _normalised(source[start:b], value_range)).ravel()
-            sums["sse"] += float(np.dot(err, err))
-            sums["max"] = max(sums["max"], float(np.abs(err).max()))
-            sums["done"] = b
+        values = ev.sample(voxel_centres(dims, slice(a, b)), None).reshape(b - a, y, x)
+        err = (values.astype(np.float64) - _normalised(source[a:b], value_range)).ravel()
+        sums["sse"] += float(np.dot(err, err))
+        sums["max"] = max(sums["max"], float(np.abs(err).max()))
         return values
 
     bricks = brick_grid_from_slabs(decode, dims, brick, margin)
@@ -94,7 +93,7 @@ def sequence_quality(asset: Asset, frames: list[int], load: Callable[[int], np.n
         data = load(i)
         if per == voxels:
             sse = 0.0
-            step = max(1, (1 << 21) // (x * y))
+            step = max(1, CHUNK // (x * y))
             for a in range(0, z, step):
                 b = min(z, a + step)
                 err = (ev.sample(voxel_centres(dims, slice(a, b)), float(n)).astype(np.float64)
