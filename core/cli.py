@@ -52,25 +52,28 @@ def _is_sequence(path: str, args) -> bool:
     return is_sequence(path) or args.frames is not None
 
 
-def _scan_sequence(path: str, args, group=None):
-    """A sequence to stream frames from (core/sequence_io.SequenceBox): nothing held whole."""
-    from .sequence_io import is_sequence, parse_frames, scan_sequence
+def _sequence_options(path: str, args) -> dict:
+    """The frames and reader options of a sequence argument, checked (scan and read take both)."""
+    from .sequence_io import is_sequence, parse_frames
 
     if not is_sequence(path):
         raise NeuvolError(f"{path}: --frames needs a frame pattern (name_####.vdb or name_%04d.vdb) or a directory")
-    frames = parse_frames(args.frames) if args.frames is not None else None
-    return scan_sequence(path, frames=frames, shape=tuple(args.shape) if args.shape else None,
-                         dtype=args.dtype, byteorder=args.byteorder, grid=args.grid, group=group)
+    return {"frames": parse_frames(args.frames) if args.frames is not None else None,
+            "shape": tuple(args.shape) if args.shape else None, "dtype": args.dtype,
+            "byteorder": args.byteorder, "grid": args.grid}
+
+
+def _scan_sequence(path: str, args, group=None):
+    """A sequence to stream frames from (core/sequence_io.SequenceBox): nothing held whole."""
+    from .sequence_io import scan_sequence
+
+    return scan_sequence(path, group=group, **_sequence_options(path, args))
 
 
 def _read_sequence(path: str, args, box=None):
-    from .sequence_io import is_sequence, parse_frames, read_sequence
+    from .sequence_io import read_sequence
 
-    if not is_sequence(path):
-        raise NeuvolError(f"{path}: --frames needs a frame pattern (name_####.vdb or name_%04d.vdb) or a directory")
-    frames = parse_frames(args.frames) if args.frames is not None else None
-    return read_sequence(path, frames=frames, box=box, shape=tuple(args.shape) if args.shape else None,
-                         dtype=args.dtype, byteorder=args.byteorder, grid=args.grid)
+    return read_sequence(path, box=box, **_sequence_options(path, args))
 
 
 def _check_time(asset, time: float, what: str = "--time", where: str = "") -> None:

@@ -152,16 +152,15 @@ def _resident_frames(frames, settings: CompressSettings, source: str, cfg: Netwo
     from .working_set import memory_for
 
     limit = settings.memory_limit or default_limit()
-    spare = limit - resident_bytes() - STEP_ALLOWANCE - network_training_bytes(cfg, keyframes)
+    taken = resident_bytes() + STEP_ALLOWANCE + network_training_bytes(cfg, keyframes)
     slots = frames.count
-    while slots > 1 and memory_for(frames, slots) > spare:
-        slots = max(1, min(slots - 1, int(spare / (1.25 * frames.frame_bytes))))
-    need = memory_for(frames, max(slots, 1))
-    if need > spare:
+    while slots > 1 and memory_for(frames, slots) > limit - taken:
+        slots -= 1
+    need = memory_for(frames, slots)
+    if need > limit - taken:
         what = "one frame" if frames.count > 1 else "the volume"
-        took = resident_bytes() + STEP_ALLOWANCE + network_training_bytes(cfg, keyframes)
         raise NeuvolError(f"{source}: --memory-limit {mib(limit)} is too small: {what} needs {mib(need)} "
-                          f"beside the {mib(took)} training itself takes")
+                          f"beside the {mib(taken)} training itself takes")
     return slots, {"limit_bytes": limit, "resident_frames": slots, "training_frames": frames.count}
 
 
@@ -176,6 +175,14 @@ def _evaluation(q: Quality, value_span: float) -> dict:
     if q.samples is None:
         return {"method": "every voxel"}
     return {"method": "subsampled", "samples_per_frame": q.samples, "psnr_db_ci95": q.psnr_ci95_db(value_span)}
+
+
+def _training_record(result, settings: CompressSettings, group) -> dict:
+    """How the asset was trained, for its header."""
+    return {"epochs": result.epochs, "seconds": round(result.seconds, 2), "loss": settings.loss, "lr": settings.lr,
+            "sampling": settings.sampling, "seed": settings.seed, "stopped": result.stopped,
+            "samples_per_second": round(result.samples_per_second), "best_loss": result.best_loss,
+            "processes": 1 if group is None else group.size}
 
 
 def _memory(info: dict) -> dict:
@@ -238,10 +245,7 @@ def compress(volume: Volume, settings: CompressSettings,
     header = {
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "source": _source_info(volume),
-        "training": {"epochs": result.epochs, "seconds": round(result.seconds, 2), "loss": settings.loss,
-                     "lr": settings.lr, "sampling": settings.sampling, "seed": settings.seed,
-                     "stopped": result.stopped, "samples_per_second": round(result.samples_per_second),
-                     "best_loss": result.best_loss, "processes": 1 if group is None else group.size},
+        "training": _training_record(result, settings, group),
     }
     asset = build_asset(result.model, cfg, volume, value_range, header)
     _phase(on_phase, "evaluate", "every voxel (the empty-space bricks need the decoded field)")
@@ -314,7 +318,7 @@ def compress_sequence(seq, settings: CompressSettings, progress: Callable | None
                               f"and this network; lower --ratio, raise --keyframe-every or use a smaller network") from None
     mine = trained if group is None else group.share(trained)
     times = FrameTimes(tuple(float(frames[i]) for i in mine), tuple(keys))
-    data = TrainingFrames(len(mine), seq.dims, lambda j: seq.frame_data(mine[j]), (lo, hi), seq.dtype, times.times)
+    data = TrainingFrames(len(mine), seq.dims, lambda j: seq.frame_data(mine[j]), (lo, hi), seq.dtype)
     resident, memory = _resident_frames(data, settings, seq.source, cfg, len(keys))
     ts = _train_settings(settings, resident)
     on_epoch = _snapshots(snapshot, lambda model: build_asset(model, cfg, seq, (lo, hi), {}, keys))
@@ -328,10 +332,7 @@ def compress_sequence(seq, settings: CompressSettings, progress: Callable | None
                    "grid": seq.grid_name, "frames": len(frames), "sha256": seq.sha256()},
         "sequence": {"frames": frames, "trained": [frames[i] for i in trained],
                      "keyframe_every": settings.keyframe_every, "train_every": settings.train_every},
-        "training": {"epochs": result.epochs, "seconds": round(result.seconds, 2), "loss": settings.loss,
-                     "lr": settings.lr, "sampling": settings.sampling, "seed": settings.seed,
-                     "stopped": result.stopped, "samples_per_second": round(result.samples_per_second),
-                     "best_loss": result.best_loss, "processes": 1 if group is None else group.size},
+        "training": _training_record(result, settings, group),
     }
     asset = build_asset(result.model, cfg, seq, (lo, hi), header, keys)
     how = "every voxel" if settings.full_evaluation else "a random subset of voxels"

@@ -180,11 +180,11 @@ def train(
     # Each rank draws its own positions; rank 0's stream is a lone process's.
     gen = torch.Generator().manual_seed(s.seed + 7919 * (group.rank if group is not None else 0))
     if not isinstance(data, TrainingFrames):
-        if (np.ndim(data) == 4) != (times is not None) or (times is not None and len(times.times) != len(data)):
+        if np.ndim(data) != (3 if times is None else 4):
             raise ValueError("a (T, Z, Y, X) stack needs FrameTimes with T times; a (Z, Y, X) volume none")
-        data = TrainingFrames.from_array(np.asarray(data, dtype=np.float32), times=times and times.times)
-    elif (data.times is None) != (times is None):
-        raise ValueError("TrainingFrames of a sequence need FrameTimes, a single volume none")
+        data = TrainingFrames.from_array(np.asarray(data, dtype=np.float32))
+    if (times is None and data.count != 1) or (times is not None and len(times.times) != data.count):
+        raise ValueError("T frames need FrameTimes with T times; a single volume none")
     x, y, z = data.dims
     frames = data.count if times is not None else 1
     resident = min(s.resident_frames or data.count, data.count)

@@ -35,23 +35,21 @@ def storage_dtype(dtype: np.dtype) -> np.dtype:
 @dataclass
 class TrainingFrames:
     """`count` frames of one (X, Y, Z) box, frame j given by `load(j)` as a (Z, Y, X) array in
-    any numeric dtype; its values normalise as (v - lo) / (hi - lo). `times`: each frame's
-    time in source frame numbers (None for a single volume)."""
+    any numeric dtype; its values normalise as (v - lo) / (hi - lo). Where the frames sit in
+    time is the trainer's FrameTimes."""
 
     count: int
     dims: tuple[int, int, int]
     load: Callable[[int], np.ndarray]
     value_range: tuple[float, float]
     dtype: np.dtype
-    times: tuple[float, ...] | None = None
 
     @staticmethod
-    def from_array(data: np.ndarray, value_range: tuple[float, float] = (0.0, 1.0),
-                   times: tuple[float, ...] | None = None) -> "TrainingFrames":
-        """A (Z, Y, X) volume or, with times, a (T, Z, Y, X) stack already in memory."""
-        stack = data[None] if times is None else data
+    def from_array(data: np.ndarray, value_range: tuple[float, float] = (0.0, 1.0)) -> "TrainingFrames":
+        """A (Z, Y, X) volume or a (T, Z, Y, X) stack already in memory."""
+        stack = data[None] if data.ndim == 3 else data
         z, y, x = stack.shape[1:]
-        return TrainingFrames(stack.shape[0], (x, y, z), lambda j: stack[j], value_range, stack.dtype, times)
+        return TrainingFrames(stack.shape[0], (x, y, z), lambda j: stack[j], value_range, stack.dtype)
 
     @property
     def frame_bytes(self) -> int:

@@ -2,7 +2,6 @@
 import json
 import queue
 import re
-import os
 import signal
 import subprocess
 import sys
@@ -17,15 +16,9 @@ import pytest
 from neuvol.core.cli import main
 from neuvol.core.metrics import psnr
 from neuvol.core.volume_io import read_volume
+from support.cli import FUEL, run
 
-FUEL = "volumes/fuel_64x33x32_uint8.raw"
 EPOCHS = 15  # ~35 dB on fuel at 1:5 (6 epochs gave 22.6 dB, too near the 19-20 dB of trivial fields)
-
-
-def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def _readline(proc: subprocess.Popen, timeout: float) -> str:
@@ -116,7 +109,6 @@ def test_decode_writes_every_format(fuel_asset, shared_data, tmp_path, capsys, e
 
 
 def test_decode_at_another_resolution_keeps_the_box(fuel_asset, tmp_path, capsys):
-    out = tmp_path / "half.npy"
     assert run(capsys, "decode", fuel_asset, "-o", tmp_path / "full.vdb")[0] == 0
     assert run(capsys, "decode", fuel_asset, "-o", tmp_path / "half.vdb", "--resolution", 32, 17, 16)[0] == 0
     full, half = read_volume(tmp_path / "full.vdb"), read_volume(tmp_path / "half.vdb")

@@ -15,15 +15,9 @@ from neuvol.core.decode_io import box_index_to_world, decoded_file_problem
 from neuvol.core.image_io import image_problem, load_exr, load_png, save_exr, save_png
 from neuvol.core.volume_io import read_volume
 from test_render_cli import random_asset
+from support.cli import SMOKE, run
 
-SMOKE = "sequences/smoke_plume/vdb/smoke_####_64x96x64.vdb"
 SIZE = ["--width", "32", "--height", "32", "--tf", "smoke"]
-
-
-def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 @pytest.fixture(scope="module")

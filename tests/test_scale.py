@@ -19,9 +19,7 @@ from neuvol.core.quality import sequence_quality
 from neuvol.core.sequence_io import read_sequence, scan_sequence
 from neuvol.core.trainer import FrameTimes, TrainSettings, train
 from neuvol.core.working_set import TrainingFrames, WorkingSet
-
-SMOKE = "sequences/smoke_plume/vdb/smoke_####_64x96x64.vdb"
-FUEL = "volumes/fuel_64x33x32_uint8.raw"
+from support.cli import SMOKE
 
 
 def test_working_set_visits_every_frame_and_holds_what_it_says():
@@ -30,8 +28,7 @@ def test_working_set_visits_every_frame_and_holds_what_it_says():
     at once (the prefetch reads only the next one)."""
     stack = np.arange(10, dtype=np.uint8)[:, None, None, None] * np.ones((1, 3, 4, 5), np.uint8)
     loads = []
-    frames = TrainingFrames(10, (5, 4, 3), lambda j: (loads.append(j), stack[j])[1], (0.0, 9.0), np.dtype(np.uint8),
-                            tuple(float(t) for t in range(10)))
+    frames = TrainingFrames(10, (5, 4, 3), lambda j: (loads.append(j), stack[j])[1], (0.0, 9.0), np.dtype(np.uint8))
     ws = WorkingSet(frames, 4, seed=3, device=torch.device("cpu"))
     try:
         assert ws.rotating and ws.data.dtype == torch.uint8  # kept in the source dtype
@@ -74,7 +71,7 @@ def test_a_rotating_working_set_learns_every_frame_at_its_own_time():
     box = VolumeSequence(stack, list(range(8)), np.eye(4), "blob")
     rmse = {}
     for resident in (3, None):
-        r = train(TrainingFrames.from_array(stack, times=times.times), cfg,
+        r = train(TrainingFrames.from_array(stack), cfg,
                   TrainSettings(epochs=48, samples_per_epoch=2**15, batch_size=4096, lr=0.02, threads=1,
                                 resident_frames=resident), times=times)
         asset = build_asset(r.model, cfg, box, (0.0, 1.0), {}, list(times.keyframes))
@@ -161,7 +158,8 @@ def test_compress_reports_its_phases_memory_and_interval(tmp_path, shared_data):
     done = events[-1]
     assert done["event"] == "done" and done["memory"]["limit_bytes"] == 20 << 30
     assert done["memory"]["resident_frames"] == 8 and done["memory"]["peak_resident_bytes"] > 0
-    assert done["evaluation"]["method"] in ("subsampled", "every voxel")
+    # 8 frames of 61x93x61 (346k voxels) are under the 2^22 / 8 samples a frame: measured exactly.
+    assert done["evaluation"] == {"method": "every voxel"}
 
 
 def test_memory_limit_mistakes_are_one_line(tmp_path, shared_data, capsys):

@@ -8,14 +8,7 @@ import pytest
 from neuvol.core.cli import main
 from neuvol.core.sequence_io import read_sequence
 from neuvol.core.volume_io import read_volume
-
-SMOKE = "sequences/smoke_plume/vdb/smoke_####_64x96x64.vdb"
-
-
-def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
+from support.cli import SMOKE, run
 
 
 @pytest.fixture(scope="module")

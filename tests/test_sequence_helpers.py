@@ -11,8 +11,7 @@ from neuvol.core.errors import NeuvolError
 from neuvol.core.sequence_io import (files_pattern, format_frames, parse_frames, read_sequence, scan_sequence,
                                      sibling_pattern)
 from neuvol.core.volume_io import read_volume
-
-SMOKE = "sequences/smoke_plume/vdb/smoke_####_64x96x64.vdb"
+from support.cli import SMOKE
 
 
 def _touch(folder: Path, *names: str) -> None:

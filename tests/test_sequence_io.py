@@ -8,8 +8,7 @@ from neuvol.core.errors import NeuvolError
 from neuvol.core.sequence_io import (find_frames, is_sequence, parse_frames, parse_pattern, place_in_box,
                                      read_sequence)
 from neuvol.core.volume_io import read_volume, write_volume
-
-SMOKE = "sequences/smoke_plume/vdb/smoke_####_64x96x64.vdb"
+from support.cli import SMOKE
 
 
 def _frames(folder: Path, name: str, numbers, shape=(4, 5, 6)) -> None:

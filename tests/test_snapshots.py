@@ -11,8 +11,7 @@ from neuvol.core.evaluator import Evaluator
 from neuvol.core.snapshots import SnapshotWriter, snapshot_path
 from neuvol.core.volume_io import read_volume
 from support.requirements import require_module
-
-FUEL = "volumes/fuel_64x33x32_uint8.raw"
+from support.cli import FUEL
 
 
 def test_snapshot_path_sits_beside_the_output(tmp_path):
