@@ -7,14 +7,11 @@ handles time.
 """
 from __future__ import annotations
 
-import os
-import threading
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
 
 from . import kernels_cpu
 from .asset import Asset
+from .cpu_pool import pool
 from .errors import NeuvolError
 
 
@@ -34,18 +31,6 @@ def time_weights(asset: Asset, time: float | None) -> tuple[int, int, float, flo
 
 
 PIECE = 1 << 16  # samples per pool task: long enough to amortise the hand-off, short enough to balance
-_pool: list[ThreadPoolExecutor] = []
-_pool_lock = threading.Lock()
-
-
-def _threads() -> ThreadPoolExecutor:
-    """One pool per process for spreading a call over the cores (the kernel releases the GIL)."""
-    with _pool_lock:
-        if not _pool:
-            _pool.append(ThreadPoolExecutor(max_workers=len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
-                                            else (os.cpu_count() or 1), thread_name_prefix="neuvol-eval"))
-        return _pool[0]
-
 
 class Evaluator:
     """Evaluates an asset's network at arbitrary normalised positions (and times)."""
@@ -119,7 +104,7 @@ class Evaluator:
             if n:
                 run(0, n)
         else:
-            for f in [_threads().submit(run, a, min(a + PIECE, n)) for a in range(0, n, PIECE)]:
+            for f in [pool().submit(run, a, min(a + PIECE, n)) for a in range(0, n, PIECE)]:
                 f.result()
         return out, grad
 

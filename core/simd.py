@@ -185,3 +185,89 @@ def corner_dots16(typingctx, tab, rows, g, f0, dots):
         return context.get_dummy_value()
 
     return sig, codegen
+
+
+def _gemm(rows: int, vectors: int):
+    """The intrinsic for a block of `rows` x `vectors` * LANES outputs (see gemm8x2)."""
+
+    @intrinsic
+    def gemm(typingctx, a, aoff, ars, aks, b, boff, bks, c, coff, crs, nk, accumulate):
+        sig = types.void(a, aoff, ars, aks, b, boff, bks, c, coff, crs, nk, accumulate)
+
+        def codegen(context, builder, signature, args):
+            a_v, aoff_v, ars_v, aks_v, b_v, boff_v, bks_v, c_v, coff_v, crs_v, nk_v, acc_v = args
+            f32, i64, i32 = ir.FloatType(), ir.IntType(64), ir.IntType(32)
+            vec = ir.VectorType(f32, LANES)
+            fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec, vec, vec]),
+                                                 f"llvm.fma.v{LANES}f32")
+            adata, bdata, cdata = [
+                builder.bitcast(context.make_array(signature.args[k])(context, builder, v).data, f32.as_pointer())
+                for k, v in ((0, a_v), (4, b_v), (7, c_v))]
+            zero = ir.Constant(vec, [0.0] * LANES)
+            splat = ir.Constant(ir.VectorType(i32, LANES), [0] * LANES)
+
+            def c_ptr(r, v):
+                at = builder.add(coff_v, builder.add(builder.mul(ir.Constant(i64, r), crs_v), ir.Constant(i64, v * LANES)))
+                return builder.bitcast(builder.gep(cdata, [at]), vec.as_pointer())
+
+            keep = builder.icmp_signed("!=", acc_v, ir.Constant(i64, 0))
+            start = [builder.select(keep, builder.load(c_ptr(r, v), align=4), zero)
+                     for r in range(rows) for v in range(vectors)]
+            entry = builder.block
+            loop = builder.append_basic_block("gemm.loop")
+            done = builder.append_basic_block("gemm.done")
+            builder.cbranch(builder.icmp_signed(">", nk_v, ir.Constant(i64, 0)), loop, done)
+
+            builder.position_at_end(loop)
+            k = builder.phi(i64)
+            k.add_incoming(ir.Constant(i64, 0), entry)
+            acc = []
+            for value in start:
+                phi = builder.phi(vec)
+                phi.add_incoming(value, entry)
+                acc.append(phi)
+            b_row = builder.add(boff_v, builder.mul(k, bks_v))
+            bs = [builder.load(builder.bitcast(builder.gep(bdata, [builder.add(b_row, ir.Constant(i64, v * LANES))]),
+                                               vec.as_pointer()), align=4) for v in range(vectors)]
+            a_col = builder.add(aoff_v, builder.mul(k, aks_v))
+            nxt = []
+            for r in range(rows):
+                ar = builder.load(builder.gep(adata, [builder.add(a_col, builder.mul(ir.Constant(i64, r), ars_v))]))
+                ab = builder.insert_element(ir.Constant(vec, ir.Undefined), ar, ir.Constant(i32, 0))
+                ab = builder.shuffle_vector(ab, ir.Constant(vec, ir.Undefined), splat)
+                nxt.extend(builder.call(fma, [ab, bs[v], acc[r * vectors + v]]) for v in range(vectors))
+            k_next = builder.add(k, ir.Constant(i64, 1))
+            k.add_incoming(k_next, loop)
+            for phi, value in zip(acc, nxt):
+                phi.add_incoming(value, loop)
+            builder.cbranch(builder.icmp_signed("<", k_next, nk_v), loop, done)
+
+            builder.position_at_end(done)
+            results = []
+            for first, value in zip(start, nxt):
+                out = builder.phi(vec)
+                out.add_incoming(first, entry)
+                out.add_incoming(value, loop)
+                results.append(out)
+            for r in range(rows):
+                for v in range(vectors):
+                    builder.store(results[r * vectors + v], c_ptr(r, v), align=4)
+            return context.get_dummy_value()
+
+        return sig, codegen
+
+    return gemm
+
+
+GEMM_ROWS = 8
+gemm8x2 = _gemm(GEMM_ROWS, 2)
+gemm8x2.__doc__ = """A register-blocked product for the trainer's sample-major tiles:
+
+    C[r, j] (+)= sum_k A[r, k] B[k, j]   for r < 8, j < 32,
+
+with A[r, k] = a[aoff + r·ars + k·aks] (any strides, so A may be a tile or its transpose),
+B[k, j] = b[boff + k·bks + j] (rows contiguous), C[r, j] = c[coff + r·crs + j]; k < nk. With
+accumulate != 0 the block adds to C, else it overwrites it. The 16 accumulators stay in registers
+for the whole reduction. All float32, no bounds checks."""
+gemm8x1 = _gemm(GEMM_ROWS, 1)  # 16 columns: what is left of a row after blocks of 32
+

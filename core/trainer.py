@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import math
+from contextlib import contextmanager
 import os
 import time
 from dataclasses import dataclass, field
@@ -193,11 +194,13 @@ def train(
     working = WorkingSet(data, resident, s.seed, device)
     if on_phase is not None:
         on_phase(Phase("train"))
+    threads = torch.get_num_threads()
     try:
         return _fit(working, data.value_range, cfg, s, device, gen, (x, y, z), frames, times,
                     progress, should_stop, on_epoch, group, clock)
     finally:
         working.close()
+        torch.set_num_threads(threads)
 
 
 def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings, device, gen, dims, frames: int,
@@ -212,7 +215,9 @@ def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings,
         if times is not None:  # each rank holds its share: epochs are sized by all frames
             frames = int(group.sum_(torch.tensor([frames]))[0])
     params = list(model.parameters())
-    opt = torch.optim.Adam(params, lr=s.lr)
+    # Fused Adam: one pass over each parameter (the latent grid is most of them), 4x faster
+    # on the CPU than the default per-tensor loop.
+    opt = torch.optim.Adam(params, lr=s.lr, fused=True)
     # Epochs are kept short so progress, the best-model check and cancelling stay responsive.
     per_epoch = s.samples_per_epoch or int(np.clip(x * y * z * frames, 2**18, 2**20))
     batch = min(s.batch_size, per_epoch)
@@ -223,6 +228,7 @@ def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings,
     if s.sampling == "density":
         sampler.set_weights(density_weights(vol_dev, cells, value_range))
     draw = _Draws(sampler, gen, device, times, cfg.time_encoding, working)
+    fused = _fused_step(model, working, value_range, s.loss, device)
 
     best_state, best_loss, best_mse = None, math.inf, math.inf
     history: list[float] = []
@@ -248,7 +254,8 @@ def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings,
 
     for epoch in range(1, s.epochs + 1):
         if s.sampling == "adaptive" and epoch > 1 and (epoch - 1) % s.resample_every == 0:
-            sampler.set_weights(_error_grid(model, vol_dev, cells, gen, device, draw, value_range))
+            with _torch_threads(fused.threads if fused is not None else torch.get_num_threads()):
+                sampler.set_weights(_error_grid(model, vol_dev, cells, gen, device, draw, value_range))
             # Losses under the new distribution are not comparable with earlier ones: pick the
             # best model among epochs sampled the same way.
             best_loss = math.inf
@@ -263,11 +270,14 @@ def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings,
             for g in opt.param_groups:
                 g["lr"] = lr
             u, frame = draw.positions(batch)
-            diff = draw.predict(model, u, frame) - reference_at(vol_dev, u, frame, value_range)
-            loss = diff.abs().mean() if s.loss == "l1" else (diff * diff).mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            step_loss, step_mse = float(loss.detach()), float((diff.detach() ** 2).mean())
+            if fused is not None:
+                step_loss, step_mse = fused(u, frame, *draw.frame_inputs(frame))
+            else:
+                diff = draw.predict(model, u, frame) - reference_at(vol_dev, u, frame, value_range)
+                loss = diff.abs().mean() if s.loss == "l1" else (diff * diff).mean()
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                step_loss, step_mse = float(loss.detach()), float((diff.detach() ** 2).mean())
             if group is not None:
                 step_loss, step_mse = group.average_gradients(params, step_loss, step_mse)
             opt.step()
@@ -305,6 +315,28 @@ def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings,
                        samples / max(seconds, 1e-9), stopped, history)
 
 
+def _fused_step(model: FVSRN, working: WorkingSet, value_range, loss: str, device):
+    """On the CPU, the step that runs forward, loss and backward in one numba kernel per
+    thread (core/fused_step.py); None on a GPU, where autograd's kernels are the fast path."""
+    if device.type != "cpu":
+        return None
+    from .fused_step import FusedStep
+    step = FusedStep(model, working.data, value_range, loss, torch.get_num_threads())
+    torch.set_num_threads(1)  # PyTorch's own threads (Adam, the draws) would contend with it
+    return step
+
+
+@contextmanager
+def _torch_threads(n: int):
+    """PyTorch on n threads for a while (the error grid's large batches), then as before."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def _psnr(mse: float) -> float:
     return float(-10.0 * math.log10(max(mse, 1e-20)))
 
@@ -333,12 +365,20 @@ class _Draws:
         u = self.sampler.draw(n).to(self.device)
         return u, self.frames_for(n)
 
+    def frame_inputs(self, frame: torch.Tensor | None) -> tuple:
+        """Each sample's keyframe, the next keyframe's weight and its time input (None for
+        time encodings without one), from its working-set slot; () for a single volume."""
+        if frame is None:
+            return ()
+        which = self.working.resident.to(self.device)[frame] if self.working.rotating else frame
+        key, wkey, tn = (k[which] for k in self.keys)
+        return key, wkey, tn if self.direct else None
+
     def predict(self, model: FVSRN, u: torch.Tensor, frame: torch.Tensor | None) -> torch.Tensor:
         if frame is None:
             return model(u)
-        which = self.working.resident.to(self.device)[frame] if self.working.rotating else frame
-        key, wkey, tn = (k[which] for k in self.keys)
-        return model(u, tn if self.direct else None, key, wkey)
+        key, wkey, tn = self.frame_inputs(frame)
+        return model(u, tn, key, wkey)
 
 
 @torch.no_grad()

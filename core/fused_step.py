@@ -1,0 +1,126 @@
+"""The trainer's step on the CPU: forward, loss and backward in one fused numba kernel per thread
+(core/kernels_train.py), the gradients handed to PyTorch's optimiser as the parameters' `.grad`.
+
+Autograd's step is a chain of memory-bound passes over the batch (the latent scatter, the
+gather, element-wise products: ~85 % of its time, benchmarks/results/cpu.md); here each tile of
+samples stays in cache from the encoding to its gradients. PyTorch keeps everything around the
+step — the parameters, Adam, the schedule, checkpoints, the all-reduce of a distributed run — so
+the trainer's semantics do not depend on which step runs.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from . import kernels_train
+from .cpu_pool import pool
+from .kernels_cpu import ACT_IDS
+from .model import FVSRN
+
+_HALF = np.arange(1 << 16, dtype=np.uint16).view(np.float16).astype(np.float32)
+
+
+class FusedStep:
+    """One training step's gradients for `model` against `volume`, a (S, Z, Y, X) tensor of
+    resident frames in its source dtype (read at each call, so a rotating working set may refill
+    it in place), split over `threads` threads."""
+
+    def __init__(self, model: FVSRN, volume: torch.Tensor, value_range: tuple[float, float], loss: str,
+                 threads: int):
+        self.model, self.volume, self.l2 = model, volume, loss == "l2"
+        lo, hi = value_range
+        self.lo, self.inv = np.float32(lo), np.float32(1.0 / (hi - lo))
+        cfg = model.cfg
+        self.m, self.act = cfg.fourier_features, ACT_IDS[cfg.activation]
+        self.res = np.array(cfg.latent_res, dtype=np.int64)
+        self.dims = np.array(volume.shape[:0:-1], dtype=np.int64)  # (X, Y, Z)
+        layers = list(model.layers)
+        shapes = [(layer.out_features, layer.in_features) for layer in layers]
+        sizes = [o * i for o, i in shapes]
+        self.layout = np.array([(o, i, sum(sizes[:k]), sum(s[0] for s in shapes[:k]))
+                                for k, (o, i) in enumerate(shapes)], dtype=np.int64)
+        self.w = np.empty(sum(sizes), np.float32)
+        self.wt = np.empty_like(self.w)
+        self.b = np.empty(sum(o for o, _ in shapes), np.float32)
+        self.threads = max(1, threads)
+        keys, texels, nfeat = model.latent.shape
+        self.gw = np.zeros((self.threads, self.w.size), np.float32)
+        self.gb = np.zeros((self.threads, self.b.size), np.float32)
+        self.gtab = np.zeros((keys * texels, nfeat), np.float32)
+        self.priv = [np.zeros((0, nfeat), np.float32) for _ in range(self.threads)]  # grown on demand
+        self.stats = np.zeros((self.threads, 2), np.float64)
+        # The shared latent gradient and thread 0's weight gradients (summed into) are the
+        # parameters' gradients.
+        views = {id(model.latent): torch.from_numpy(self.gtab).view(model.latent.shape)}
+        for (o, i, woff, boff), layer in zip(self.layout, layers):
+            views[id(layer.weight)] = torch.from_numpy(self.gw[0, woff:woff + o * i]).view(o, i)
+            views[id(layer.bias)] = torch.from_numpy(self.gb[0, boff:boff + o])
+        self.grads = [(p, views[id(p)]) for p in model.parameters()]
+
+    def _pack(self) -> None:
+        for (o, i, woff, boff), layer in zip(self.layout, self.model.layers):
+            wv = layer.weight.detach().numpy()
+            self.w[woff:woff + o * i] = wv.reshape(-1)
+            self.wt[woff:woff + o * i] = wv.T.reshape(-1)
+            self.b[boff:boff + o] = layer.bias.detach().numpy()
+
+    def __call__(self, u: torch.Tensor, frame: torch.Tensor | None = None, key: torch.Tensor | None = None,
+                 wkey: torch.Tensor | None = None, tn: torch.Tensor | None = None) -> tuple[float, float]:
+        """Set every parameter's .grad to d loss / d parameter for the samples u (N, 3) (frame:
+        each sample's frame of the volume; key, wkey, tn: its keyframe pair and time input), the
+        loss being the mean over them. Returns the mean loss and MSE."""
+        self._pack()
+        n = u.shape[0]
+        empty_i, empty_f = np.empty(0, np.int64), np.empty(0, np.float32)
+
+        def arr(t, empty):
+            return empty if t is None else np.ascontiguousarray(t.detach().numpy())
+
+        un = np.ascontiguousarray(u.detach().numpy(), dtype=np.float32)
+        fr, ky, wk, tt = arr(frame, empty_i), arr(key, empty_i), arr(wkey, empty_f), arr(tn, empty_f)
+        vol = self.volume.detach().numpy()
+        lut = empty_f
+        if vol.dtype == np.float16:
+            vol, lut = vol.view(np.uint16), _HALF
+        vol = vol.reshape(-1)
+        tab = self.model.latent.detach().numpy().reshape(self.gtab.shape)
+        keyframes = self.model.latent.shape[0]
+        inv_n = np.float32(1.0 / n)
+        keys = np.empty(n, np.uint16)
+        kernels_train.sort_keys(un, fr, self.res, keys)
+        order = np.argsort(keys, kind="stable")  # a radix sort for 16-bit keys
+        cuts = [n * k // self.threads for k in range(self.threads + 1)]
+        # Sorted, each thread's samples cover one stretch of the latent table: thread k owns
+        # the rows up to its last, and rows it shares with earlier threads go to a buffer of
+        # its own, added in afterwards (the table has 8 + 16 corners' worth of overlap).
+        spans = [kernels_train.row_span(un, order[cuts[k]:cuts[k + 1]], ky, self.res, keyframes)
+                 for k in range(self.threads)]
+        rows = self.gtab.shape[0]
+        own = []
+        for k, (first, last) in enumerate(spans):
+            lo_k = 0 if k == 0 else own[-1][1] + 1
+            hi_k = rows - 1 if k == self.threads - 1 else max(last, lo_k - 1)
+            own.append((lo_k, hi_k, max(0, lo_k - first)))
+            if self.priv[k].shape[0] < own[-1][2]:
+                self.priv[k] = np.zeros((own[-1][2], self.gtab.shape[1]), np.float32)
+
+        def run(k: int) -> None:
+            lo_k, hi_k, shared = own[k]
+            kernels_train.train_step(
+                un, order[cuts[k]:cuts[k + 1]], ky, wk, tt, fr, vol, self.dims, lut, self.lo, self.inv, self.m,
+                self.res, tab, keyframes, self.w, self.wt, self.b, self.layout, self.act, self.l2, inv_n,
+                self.gw[k], self.gb[k], self.gtab, lo_k, hi_k, self.priv[k][:shared], self.stats[k])
+
+        others = [pool().submit(run, k) for k in range(1, self.threads)]
+        run(0)
+        for f in others:
+            f.result()
+        for k in range(1, self.threads):
+            self.gw[0] += self.gw[k]
+            self.gb[0] += self.gb[k]
+            lo_k, _, shared = own[k]
+            self.gtab[lo_k - shared:lo_k] += self.priv[k][:shared]
+        for p, g in self.grads:
+            p.grad = g
+        total = self.stats.sum(0)
+        return float(total[1] if self.l2 else total[0]) / n, float(total[1]) / n
