@@ -1,8 +1,9 @@
-"""Training throughput on the CPU: core/trainer.py against a plain PyTorch fp32 step of the same
-network (nn.Linear, the activation as written, latent interpolation by indexing: what autograd
-makes of the textbook model), side by side in one run, for the default and the 6x48 networks;
-the share of the machine's FMA peak (benchmarks/fma_peak.py); and where a step's time goes
-(torch.profiler, the default network).
+"""Training throughput on the CPU, side by side in one run on the same volume and weights:
+core/trainer.py with its fused numba step (what `neuvol compress` runs), the same trainer with
+PyTorch autograd's step, and a textbook PyTorch fp32 step (nn.Linear, the activation as written,
+latent interpolation by indexing), for the default and the 6x48 networks; samples/s, the ratio
+against PyTorch, the share of the machine's FMA peak (benchmarks/fma_peak.py); and where a fused
+step's time goes.
 
     python benchmarks/training.py [--volume engine_256x256x128_uint8] [--seconds 20]
 """
@@ -22,15 +23,19 @@ sys.path.insert(0, str(ROOT.parent))
 
 from fma_peak import fma_peak_flops  # noqa: E402
 
+from neuvol.core import trainer  # noqa: E402
 from neuvol.core.config import NetworkConfig  # noqa: E402
+from neuvol.core.fused_step import FusedStep  # noqa: E402
 from neuvol.core.model import FVSRN, trilinear_corners  # noqa: E402
+from neuvol.core.sampling import CellSampler, coarse_cells  # noqa: E402
 from neuvol.core.trainer import TrainSettings, reference_at, train  # noqa: E402
 from neuvol.core.volume_io import read_volume  # noqa: E402
+from neuvol.core.working_set import TrainingFrames  # noqa: E402
 
 BATCH = 16384
 
 
-def plain_step(cfg: NetworkConfig, vol: torch.Tensor):
+def plain_step(cfg: NetworkConfig, vol: torch.Tensor, value_range):
     """One textbook PyTorch training step of the same network (returns a callable)."""
     model = FVSRN(cfg)
     layers = model.layers
@@ -52,7 +57,7 @@ def plain_step(cfg: NetworkConfig, vol: torch.Tensor):
         h = torch.cat([model.encode(u), latent], 1)
         for layer in layers[:-1]:
             h = act(layer(h))
-        loss = (layers[-1](h)[:, 0] - reference_at(vol, u)).abs().mean()
+        loss = (layers[-1](h)[:, 0] - reference_at(vol, u, None, value_range)).abs().mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -68,37 +73,83 @@ def rate(step, seconds: float) -> float:
     return n * BATCH / (time.perf_counter() - t)
 
 
+def trainer_rate(frames: TrainingFrames, cfg: NetworkConfig, seconds: float, threads: int, fused: bool) -> float:
+    """Samples/s of core/trainer.train for `seconds`, with its fused step or autograd's."""
+    factory = trainer._fused_step
+    if not fused:
+        trainer._fused_step = lambda *args: None
+    try:
+        return train(frames, cfg, TrainSettings(epochs=10_000, time_limit=seconds, threads=threads)).samples_per_second
+    finally:
+        trainer._fused_step = factory
+
+
+def step_breakdown(vol: torch.Tensor, value_range, cfg: NetworkConfig, threads: int, steps: int = 60) -> dict:
+    """Milliseconds per step of the trainer's three parts: drawing positions, the fused step
+    (sort, kernels on every thread, gradient hand-over) and PyTorch's fused Adam."""
+    model = FVSRN(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=0.01, fused=True)
+    step = FusedStep(model, vol[None], value_range, "l1", threads)
+    gen = torch.Generator().manual_seed(0)
+    sampler = CellSampler(coarse_cells(tuple(vol.shape[::-1])), gen)
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the trainer runs it
+    spent = {"draw positions": 0.0, "fused step": 0.0, "Adam": 0.0}
+    try:
+        for i in range(steps + 5):
+            t0 = time.perf_counter()
+            u = sampler.draw(BATCH)
+            t1 = time.perf_counter()
+            step(u)
+            t2 = time.perf_counter()
+            opt.step()
+            t3 = time.perf_counter()
+            if i >= 5:
+                for key, dt in zip(spent, (t1 - t0, t2 - t1, t3 - t2)):
+                    spent[key] += dt * 1e3 / steps
+    finally:
+        torch.set_num_threads(before)
+    return spent
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--volume", default="engine_256x256x128_uint8")
     parser.add_argument("--seconds", type=float, default=20.0, help="per measurement")
     args = parser.parse_args()
     threads = len(os.sched_getaffinity(0))
-    torch.set_num_threads(threads)
     volume = read_volume(ROOT.parent / "shared" / "data" / "volumes" / f"{args.volume}.raw")
-    lo, hi = float(volume.data.min()), float(volume.data.max())
-    normalised = ((volume.data.astype(np.float32) - lo) / (hi - lo)).astype(np.float32)
-    vol = torch.from_numpy(normalised)
+    value_range = (float(volume.data.min()), float(volume.data.max()))
+    # As `neuvol compress` trains: the frame in its source dtype, normalised where sampled.
+    frames = TrainingFrames(1, volume.dims, lambda _: volume.data, value_range, volume.data.dtype)
+    vol = torch.from_numpy(np.ascontiguousarray(volume.data))
     peak = fma_peak_flops(threads)
-    print(f"{args.volume}, batch {BATCH}, {threads} threads, FMA peak {peak / 1e9:.0f} GFLOP/s")
-    print("| network | neuvol trainer M samples/s | plain PyTorch M samples/s | ratio | share of peak |")
-    print("|---|---:|---:|---:|---:|")
-    for cfg in (NetworkConfig(), NetworkConfig(channels=48, hidden_layers=6)):
-        result = train(normalised, cfg, TrainSettings(epochs=10_000, time_limit=args.seconds, threads=threads))
-        ours = result.samples_per_second
-        ref = rate(plain_step(cfg, vol), args.seconds)
+    print(f"{args.volume} ({volume.data.dtype}), batch {BATCH}, {threads} threads, "
+          f"FMA peak {peak / 1e9:.0f} GFLOP/s, load average {os.getloadavg()[0]:.2f} at the start")
+    print("| network | neuvol, fused step M samples/s | neuvol, autograd step | plain PyTorch | "
+          "fused vs autograd | fused vs plain | share of peak |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    # The default network (32^3 latent grid), the 6x48 one, and the default with the grid
+    # `neuvol compress --ratio 100` gives engine (what the compression table trains).
+    for name, cfg in (("3x32", NetworkConfig()), ("6x48", NetworkConfig(channels=48, hidden_layers=6)),
+                      ("3x32 at 1:100", NetworkConfig(latent_res=(22, 21, 10)))):
+        ours = trainer_rate(frames, cfg, args.seconds, threads, fused=True)
+        autograd = trainer_rate(frames, cfg, args.seconds, threads, fused=False)
+        torch.set_num_threads(threads)
+        plain = rate(plain_step(cfg, vol, value_range), args.seconds)
         flops = 3 * 2 * sum(o * i for o, i in cfg.layer_shapes())  # forward, input and weight gradients
-        print(f"| {cfg.hidden_layers}x{cfg.channels} | {ours / 1e6:.2f} | {ref / 1e6:.2f} | {ours / ref:.2f}x "
-              f"| {ours * flops / peak:.1%} |")
-
-    from torch.profiler import ProfilerActivity, profile
-
-    cfg = NetworkConfig()
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
-        train(normalised, cfg, TrainSettings(epochs=1, samples_per_epoch=BATCH * 20, threads=threads))
+        print(f"| {name}, grid {'x'.join(map(str, cfg.latent_res))} | {ours / 1e6:.2f} | {autograd / 1e6:.2f} | {plain / 1e6:.2f} "
+              f"| {ours / autograd:.2f}x | {ours / plain:.2f}x | {ours * flops / peak:.1%} |")
+    spent = step_breakdown(vol, value_range, NetworkConfig(), threads)
+    total = sum(spent.values())
     print()
-    print("Where a default-network training step's time goes (torch.profiler, self CPU time):")
-    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
+    print(f"Where a default-network step's {total:.2f} ms go ({BATCH / total / 1e3:.2f} M samples/s without "
+          "the trainer's bookkeeping):")
+    print("| part | ms | share |")
+    print("|---|---:|---:|")
+    for key, ms in spent.items():
+        print(f"| {key} | {ms:.2f} | {ms / total:.0%} |")
+    print(f"load average {os.getloadavg()[0]:.2f} at the end")
     return 0
 
 

@@ -14,19 +14,21 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .simd import BLOCK, T, corner_dots16, corners16, dense1, dense4
+from .simd import BLOCK, T, corner_dots16, corners16, dense1, dense4, sine_rows, snake_rows
 
 ACT_IDS = {"snakealt": 0, "snake": 1, "sine": 2, "relu": 3}
 TWO_PI = 2.0 * np.pi
 
 
 @njit(inline="always", fastmath=True)
-def _sin(x):
-    # reduce to [-pi, pi], fold to [-pi/2, pi/2], odd Taylor polynomial of degree 11
-    x = x - np.float32(TWO_PI) * np.floor(x * np.float32(1.0 / TWO_PI) + np.float32(0.5))
-    hp = np.float32(np.pi / 2)
-    x = np.float32(np.pi) - x if x > hp else x
-    x = -np.float32(np.pi) - x if x < -hp else x
+def _reduce(x):
+    """x mod 2π into [-π, π]."""
+    return x - np.float32(TWO_PI) * np.floor(x * np.float32(1.0 / TWO_PI) + np.float32(0.5))
+
+
+@njit(inline="always", fastmath=True)
+def _sin_folded(x):
+    """sin x for x in [-π/2, π/2]: odd Taylor polynomial of degree 11."""
     x2 = x * x
     p = np.float32(-2.5052108e-08)
     p = p * x2 + np.float32(2.7557319e-06)
@@ -34,6 +36,26 @@ def _sin(x):
     p = p * x2 + np.float32(8.3333333e-03)
     p = p * x2 + np.float32(-1.6666667e-01)
     return x + x * x2 * p
+
+
+@njit(inline="always", fastmath=True)
+def _sin(x):
+    # reduce to [-pi, pi], fold to [-pi/2, pi/2]
+    x = _reduce(x)
+    hp = np.float32(np.pi / 2)
+    x = np.float32(np.pi) - x if x > hp else x
+    x = -np.float32(np.pi) - x if x < -hp else x
+    return _sin_folded(x)
+
+
+@njit(inline="always", fastmath=True)
+def _sincos(x):
+    """sin x and cos x from one range reduction: on [-π, π], cos x = sin(π/2 - |x|)."""
+    r = _reduce(x)
+    hp = np.float32(np.pi / 2)
+    f = np.float32(np.pi) - r if r > hp else r
+    f = -np.float32(np.pi) - f if f < -hp else f
+    return _sin_folded(f), _sin_folded(hp - abs(r))
 
 
 @njit(inline="always", fastmath=True)
@@ -75,7 +97,7 @@ def _encode_tile(u, s0, n, tn, m, res, tab, tscale, toff, h):
         ix = min(np.int64(gx), irx - 2)
         iy = min(np.int64(gy), iry - 2)
         iz = min(np.int64(gz), res[2] - 2)
-        fx, fy, fz = gx - ix, gy - iy, gz - iz
+        fx, fy, fz = gx - np.float32(ix), gy - np.float32(iy), gz - np.float32(iz)  # float32: an int64 would promote to float64
         b0 = (iz * iry + iy) * irx + ix
         for k in range(8):
             dx, dy, dz = k & 1, (k >> 1) & 1, (k >> 2) & 1
@@ -111,7 +133,14 @@ def _matmul(w, off, nout, nin, x, y):
 @njit(inline="always", fastmath=True)
 def _bias_act(y, b, off, nout, act, pre, keep):
     """y = act(y + b) over a tile; with keep, pre = y + b (the adjoint needs it). The activation
-    is chosen outside the lane loops so each loop vectorises."""
+    is chosen outside the lane loops so each loop vectorises; without keep, snake and sine run
+    16 lanes at a time (simd.snake_rows)."""
+    if not keep and act <= 2:
+        if act == 2:
+            sine_rows(y, y, b, off, nout, T, np.float32(0.0))
+        else:
+            snake_rows(y, y, b, off, nout, T, np.float32(0.5) if act == 0 else np.float32(1.0))
+        return
     for o in range(nout):
         bo = b[off + o]
         if keep:

@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit
 
 from .kernels_cpu import _sin
-from .simd import GEMM_ROWS, LANES, corners16, gemm8x1, gemm8x2
+from .simd import GEMM_ROWS, LANES, corners16, gemm8x1, gemm8x2, sine_slopes, snake_slopes
 
 TT = 32  # samples per tile: a tile's layer inputs, activation slopes and gradients stay in L1/L2
 
@@ -141,29 +141,20 @@ def _encode_rows(u, order, s0, n, key, wkey, tn, m, res, tab, keyframes, x, four
 
 
 @njit(inline="always", fastmath=True)
-def _activate(p, x, bias, act):
+def _activate(p, x, bias, boff, act):
     """x = act(p + bias), and p = act'(p + bias), the slope the backward pass multiplies by, over
-    (TT, nout) tiles: snake's sin 2v is computed here beside sin v, two independent polynomials
-    in one loop, and the backward pass is a product."""
+    (TT, nout) tiles, 16 lanes at a time (simd.snake_slopes): snake's sin 2v = 2 sin v cos v and
+    sine's cos v come from the same range reduction as sin v, and the backward pass is a product."""
     nout = p.shape[1]
     if act == 0 or act == 1:
-        slope = np.float32(0.5) if act == 0 else np.float32(1.0)
-        for t in range(TT):
-            for o in range(nout):
-                v = p[t, o] + bias[o]
-                sv = _sin(v)
-                x[t, o] = slope * v + sv * sv
-                p[t, o] = slope + _sin(np.float32(2.0) * v)
+        snake_slopes(p, x, bias, boff, TT, nout, np.float32(0.5) if act == 0 else np.float32(1.0))
     elif act == 2:
-        for t in range(TT):
-            for o in range(nout):
-                v = p[t, o] + bias[o]
-                x[t, o] = _sin(v)
-                p[t, o] = _sin(v + np.float32(np.pi / 2))
+        sine_slopes(p, x, bias, boff, TT, nout, np.float32(0.0))
     else:
+        bl = bias[boff:boff + nout]
         for t in range(TT):
             for o in range(nout):
-                v = p[t, o] + bias[o]
+                v = p[t, o] + bl[o]
                 x[t, o] = max(v, np.float32(0.0))
                 p[t, o] = np.float32(1.0) if v > 0 else np.float32(0.0)
 
@@ -256,18 +247,18 @@ def train_step(u, order, key, wkey, tn, frame, vol, dims, lut, lo, inv, m, res, 
     x0 = xbuf[:xo[1]].reshape(TT, layout[0, 1])
     xl = xbuf[xo[last]:].reshape(TT, cl)
     gl = gbuf[:TT * cl].reshape(TT, cl)
-    ref = np.empty(TT, np.float32)
+    ref = np.empty(n, np.float32)
+    for i in range(n):  # the targets first, in one short loop: many voxel loads in flight at once
+        s = order[i]
+        ref[i] = _reference(vol, dims, lut, lo, inv, frame[s] if frame.size else 0, u[s, 0], u[s, 1], u[s, 2])
     for s0 in range(0, n, TT):
         valid = min(TT, n - s0)
-        for t in range(valid):
-            s = order[s0 + t]
-            ref[t] = _reference(vol, dims, lut, lo, inv, frame[s] if frame.size else 0, u[s, 0], u[s, 1], u[s, 2])
         _encode_rows(u, order, s0, n, key, wkey, tn, m, res, tab, keyframes, x0, four, rows, cw, z1, z2)
         for li in range(last):
             nout, nin, woff, boff = layout[li, 0], layout[li, 1], layout[li, 2], layout[li, 3]
             _product(xbuf, xo[li], nin, 1, wt, woff, nout, pbuf, po[li], nout, TT, nout, nin, 0)
             _activate(pbuf[po[li]:po[li] + TT * nout].reshape(TT, nout),
-                      xbuf[xo[li + 1]:xo[li + 2]].reshape(TT, nout), b[boff:boff + nout], act)
+                      xbuf[xo[li + 1]:xo[li + 2]].reshape(TT, nout), b, boff, act)
         for t in range(TT):  # the output, the loss and its gradient
             gout[t] = np.float32(0.0)
             if t >= valid:
@@ -275,7 +266,7 @@ def train_step(u, order, key, wkey, tn, frame, vol, dims, lut, lo, inv, m, res, 
             y = b[bl]
             for i in range(cl):
                 y += xl[t, i] * wout[i]
-            d = y - ref[t]
+            d = y - ref[s0 + t]
             stats[0] += abs(d)
             stats[1] += d * d
             gout[t] = inv_n * (np.float32(2.0) * d if l2 else (np.float32(1.0) if d > 0 else

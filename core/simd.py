@@ -11,6 +11,7 @@ file, touch that one (or clear core/__pycache__) so the kernel is compiled again
 """
 from __future__ import annotations
 
+import numpy as np
 from llvmlite import ir
 from numba import types
 from numba.core import cgutils
@@ -271,3 +272,101 @@ accumulate != 0 the block adds to C, else it overwrites it. The 16 accumulators 
 for the whole reduction. All float32, no bounds checks."""
 gemm8x1 = _gemm(GEMM_ROWS, 1)  # 16 columns: what is left of a row after blocks of 32
 
+
+
+def _vector_sincos(builder, v, cos: bool):
+    """sin v (and cos v) of a float vector as kernels_cpu._sin / _sincos compute them: one range
+    reduction to [-π, π], a fold to [-π/2, π/2], the degree-11 polynomial."""
+    vec = v.type
+
+    def splat(c):
+        return ir.Constant(vec, [float(np.float32(c))] * vec.count)
+
+    def op(name, a, b):
+        return getattr(builder, name)(a, b, flags=("fast",))
+
+    floor = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec]), f"llvm.floor.v{vec.count}f32")
+    fabs = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec]), f"llvm.fabs.v{vec.count}f32")
+    two_pi = 2.0 * np.pi
+    turns = builder.call(floor, [op("fadd", op("fmul", v, splat(1.0 / two_pi)), splat(0.5))])
+    r = op("fsub", v, op("fmul", turns, splat(two_pi)))
+    hp = splat(np.pi / 2)
+    f = builder.select(builder.fcmp_ordered(">", r, hp), op("fsub", splat(np.pi), r), r)
+    f = builder.select(builder.fcmp_ordered("<", f, splat(-np.pi / 2)), op("fsub", splat(-np.pi), f), f)
+
+    def folded(x):
+        x2 = op("fmul", x, x)
+        p = splat(-2.5052108e-08)
+        for c in (2.7557319e-06, -1.9841270e-04, 8.3333333e-03, -1.6666667e-01):
+            p = op("fadd", op("fmul", p, x2), splat(c))
+        return op("fadd", x, op("fmul", op("fmul", x, x2), p))
+
+    s = folded(f)
+    return (s, folded(op("fsub", hp, builder.call(fabs, [r])))) if cos else (s, None)
+
+
+def _sin_activation(snake: bool, slope: bool, bias_per_column: bool):
+    """The intrinsic for one sin-based activation over a (rows, cols) float32 tile (see
+    snake_rows): LLVM's own vectoriser stays at 8 lanes on CPUs that prefer 256-bit vectors, and
+    the activations are a fifth of a forward pass."""
+
+    @intrinsic
+    def activation(typingctx, src, dst, bias, boff, rows, cols, a):
+        if a != types.float32:
+            raise TypeError("the snake slope must be a float32")
+        sig = types.void(src, dst, bias, boff, rows, cols, a)
+
+        def codegen(context, builder, signature, args):
+            src_v, dst_v, bias_v, boff_v, rows_v, cols_v, a_v = args
+            f32, i64, i32 = ir.FloatType(), ir.IntType(64), ir.IntType(32)
+            vec = ir.VectorType(f32, LANES)
+            sdata, ddata, bdata = [
+                builder.bitcast(context.make_array(signature.args[k])(context, builder, v).data, f32.as_pointer())
+                for k, v in ((0, src_v), (1, dst_v), (2, bias_v))]
+            splat0 = ir.Constant(ir.VectorType(i32, LANES), [0] * LANES)
+
+            def broadcast(x):
+                b = builder.insert_element(ir.Constant(vec, ir.Undefined), x, ir.Constant(i32, 0))
+                return builder.shuffle_vector(b, ir.Constant(vec, ir.Undefined), splat0)
+
+            def at(base, index):
+                return builder.bitcast(builder.gep(base, [index]), vec.as_pointer())
+
+            av = broadcast(a_v)
+            with cgutils.for_range(builder, rows_v) as row:
+                r = row.index
+                row_bias = None if bias_per_column else broadcast(builder.load(builder.gep(bdata, [builder.add(boff_v, r)])))
+                chunks = builder.sdiv(cols_v, ir.Constant(i64, LANES))
+                with cgutils.for_range(builder, chunks) as chunk:
+                    j = builder.mul(chunk.index, ir.Constant(i64, LANES))
+                    offset = builder.add(builder.mul(r, cols_v), j)
+                    b = builder.load(at(bdata, builder.add(boff_v, j)), align=4) if bias_per_column else row_bias
+                    v = builder.fadd(builder.load(at(sdata, offset), align=4), b, flags=("fast",))
+                    s, c = _vector_sincos(builder, v, cos=slope)
+                    if snake:
+                        out = builder.fadd(builder.fmul(av, v, flags=("fast",)), builder.fmul(s, s, flags=("fast",)),
+                                           flags=("fast",))
+                    else:
+                        out = s
+                    builder.store(out, at(ddata, offset), align=4)
+                    if slope:  # snake: a + sin 2v = a + 2 sin v cos v; sine: cos v
+                        d = (builder.fadd(av, builder.fmul(builder.fmul(s, c, flags=("fast",)),
+                                                           ir.Constant(vec, [2.0] * LANES), flags=("fast",)),
+                                          flags=("fast",)) if snake else c)
+                        builder.store(d, at(sdata, offset), align=4)
+            return context.get_dummy_value()
+
+        return sig, codegen
+
+    return activation
+
+
+snake_rows = _sin_activation(snake=True, slope=False, bias_per_column=False)
+snake_rows.__doc__ = """dst[r, j] = a·v + sin²v, v = src[r, j] + bias[boff + r], over a C-contiguous
+(rows, cols) tile (cols a multiple of 16; src may be dst): the evaluator's feature-major layers.
+sine_rows: dst = sin v. The *_slopes variants take the bias per column (bias[boff + j]: the
+trainer's sample-major tiles) and also overwrite src with the activation's slope at v
+(a + sin 2v, cos v), which the backward pass multiplies by. No bounds checks."""
+sine_rows = _sin_activation(snake=False, slope=False, bias_per_column=False)
+snake_slopes = _sin_activation(snake=True, slope=True, bias_per_column=True)
+sine_slopes = _sin_activation(snake=False, slope=True, bias_per_column=True)

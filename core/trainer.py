@@ -215,9 +215,6 @@ def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings,
         if times is not None:  # each rank holds its share: epochs are sized by all frames
             frames = int(group.sum_(torch.tensor([frames]))[0])
     params = list(model.parameters())
-    # Fused Adam: one pass over each parameter (the latent grid is most of them), 4x faster
-    # on the CPU than the default per-tensor loop.
-    opt = torch.optim.Adam(params, lr=s.lr, fused=True)
     # Epochs are kept short so progress, the best-model check and cancelling stay responsive.
     per_epoch = s.samples_per_epoch or int(np.clip(x * y * z * frames, 2**18, 2**20))
     batch = min(s.batch_size, per_epoch)
@@ -229,6 +226,10 @@ def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings,
         sampler.set_weights(density_weights(vol_dev, cells, value_range))
     draw = _Draws(sampler, gen, device, times, cfg.time_encoding, working)
     fused = _fused_step(model, working, value_range, s.loss, device)
+    # Fused Adam: one pass over each parameter (the latent grid is most of them), 3x faster on the
+    # CPU than the default per-tensor loop; split over two threads it measured no faster (the
+    # pass is bound by memory bandwidth).
+    opt = torch.optim.Adam(params, lr=s.lr, fused=True)
 
     best_state, best_loss, best_mse = None, math.inf, math.inf
     history: list[float] = []

@@ -144,3 +144,4 @@ def test_training_with_the_fused_step_matches_autograd(shared_data, monkeypatch)
     assert fused.psnr_estimate_db > 29.0  # measured 30.6 dB, autograd's the same to 0.01 dB
     assert abs(fused.psnr_estimate_db - autograd.psnr_estimate_db) < 0.2, (fused.psnr_estimate_db,
                                                                           autograd.psnr_estimate_db)
+
