@@ -189,7 +189,7 @@ Blender's Cancel sends a child in its own process group)."""
 def stop_requests(stdin: bool = False):
     """Within the block, STOP_SIGNALS ask training to stop early (the yielded function tells);
     the best model is still evaluated, saved and reported. Requests after the first are ignored
-    until the block ends, so pressing Cancel or Ctrl-C twice can never lose the model. With
+    until the command ends, so pressing Cancel or Ctrl-C twice can never lose the model. With
     `stdin` (the JSON-lines protocol) a `stop` line on stdin asks too: a program's request that
     works the same on every OS (Windows has no SIGINT for a child)."""
     requested = []
@@ -210,8 +210,10 @@ def stop_requests(stdin: bool = False):
     try:
         yield lambda: bool(requested)
     finally:
+        # After a stop the command only returns: a late repeat (a fast stop saves within the
+        # 50 ms between two presses) must not turn its success into death by signal.
         for s, handler in old.items():
-            signal.signal(s, handler)
+            signal.signal(s, signal.SIG_IGN if requested else handler)
 
 
 # -- info / decode / evaluate ----------------------------------------------------------------------

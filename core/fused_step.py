@@ -57,6 +57,11 @@ class FusedStep:
             views[id(layer.bias)] = torch.from_numpy(self.gb[0, boff:boff + o])
         self.grads = [(p, views[id(p)]) for p in model.parameters()]
 
+    def warm_up(self) -> None:
+        """Compile the kernels for this volume's dtype (numba caches them on disk) on a few
+        fixed samples, so a time limit bounds training, not the first run's compilation."""
+        self(torch.full((8, 3), 0.5))
+
     def _pack(self) -> None:
         for (o, i, woff, boff), layer in zip(self.layout, self.model.layers):
             wv = layer.weight.detach().numpy()

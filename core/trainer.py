@@ -323,6 +323,7 @@ def _fused_step(model: FVSRN, working: WorkingSet, value_range, loss: str, devic
         return None
     from .fused_step import FusedStep
     step = FusedStep(model, working.data, value_range, loss, torch.get_num_threads())
+    step.warm_up()
     torch.set_num_threads(1)  # PyTorch's own threads (Adam, the draws) would contend with it
     return step
 
