@@ -85,8 +85,9 @@ def trainer_rate(frames: TrainingFrames, cfg: NetworkConfig, seconds: float, thr
 
 
 def step_breakdown(vol: torch.Tensor, value_range, cfg: NetworkConfig, threads: int, steps: int = 60) -> dict:
-    """Milliseconds per step of the trainer's three parts: drawing positions, the fused step
-    (sort, kernels on every thread, gradient hand-over) and PyTorch's fused Adam."""
+    """Milliseconds per step of the trainer's parts, one after the other: drawing positions, the
+    fused step (sort, kernels on every thread, gradient hand-over) and PyTorch's fused Adam. (The
+    trainer draws and sorts the next batch while Adam runs.)"""
     model = FVSRN(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=0.01, fused=True)
     step = FusedStep(model, vol[None], value_range, "l1", threads)
@@ -100,7 +101,7 @@ def step_breakdown(vol: torch.Tensor, value_range, cfg: NetworkConfig, threads: 
             t0 = time.perf_counter()
             u = sampler.draw(BATCH)
             t1 = time.perf_counter()
-            step(u)
+            step(step.plan(u))
             t2 = time.perf_counter()
             opt.step()
             t3 = time.perf_counter()

@@ -9,6 +9,8 @@ the trainer's semantics do not depend on which step runs.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
@@ -18,6 +20,22 @@ from .kernels_cpu import ACT_IDS
 from .model import FVSRN
 
 _HALF = np.arange(1 << 16, dtype=np.uint16).view(np.float16).astype(np.float32)
+
+
+@dataclass
+class Batch:
+    """A batch ready for the kernels: the samples' arrays (empty where a single volume has
+    none), their order by latent cell, each thread's share (cuts) and latent rows (own: first
+    and last row it writes, rows below the first it shares with earlier threads)."""
+
+    u: np.ndarray
+    frame: np.ndarray
+    key: np.ndarray
+    wkey: np.ndarray
+    tn: np.ndarray
+    order: np.ndarray
+    cuts: list[int]
+    own: list[tuple[int, int, int]]
 
 
 class FusedStep:
@@ -60,7 +78,7 @@ class FusedStep:
     def warm_up(self) -> None:
         """Compile the kernels for this volume's dtype (numba caches them on disk) on a few
         fixed samples, so a time limit bounds training, not the first run's compilation."""
-        self(torch.full((8, 3), 0.5))
+        self(self.plan(torch.full((8, 3), 0.5)))
 
     def _pack(self) -> None:
         for (o, i, woff, boff), layer in zip(self.layout, self.model.layers):
@@ -69,28 +87,19 @@ class FusedStep:
             self.wt[woff:woff + o * i] = wv.T.reshape(-1)
             self.b[boff:boff + o] = layer.bias.detach().numpy()
 
-    def __call__(self, u: torch.Tensor, frame: torch.Tensor | None = None, key: torch.Tensor | None = None,
-                 wkey: torch.Tensor | None = None, tn: torch.Tensor | None = None) -> tuple[float, float]:
-        """Set every parameter's .grad to d loss / d parameter for the samples u (N, 3) (frame:
-        each sample's frame of the volume; key, wkey, tn: its keyframe pair and time input), the
-        loss being the mean over them. Returns the mean loss and MSE."""
-        self._pack()
-        n = u.shape[0]
+    def plan(self, u: torch.Tensor, frame: torch.Tensor | None = None, key: torch.Tensor | None = None,
+             wkey: torch.Tensor | None = None, tn: torch.Tensor | None = None) -> "Batch":
+        """The samples u (N, 3) (frame: each sample's frame of the volume; key, wkey, tn: its
+        keyframe pair and time input) sorted and shared out between the threads. Independent of
+        the parameters, so the trainer plans the next batch while Adam updates them."""
         empty_i, empty_f = np.empty(0, np.int64), np.empty(0, np.float32)
 
         def arr(t, empty):
             return empty if t is None else np.ascontiguousarray(t.detach().numpy())
 
         un = np.ascontiguousarray(u.detach().numpy(), dtype=np.float32)
-        fr, ky, wk, tt = arr(frame, empty_i), arr(key, empty_i), arr(wkey, empty_f), arr(tn, empty_f)
-        vol = self.volume.detach().numpy()
-        lut = empty_f
-        if vol.dtype == np.float16:
-            vol, lut = vol.view(np.uint16), _HALF
-        vol = vol.reshape(-1)
-        tab = self.model.latent.detach().numpy().reshape(self.gtab.shape)
-        keyframes = self.model.latent.shape[0]
-        inv_n = np.float32(1.0 / n)
+        fr, ky = arr(frame, empty_i), arr(key, empty_i)
+        n = un.shape[0]
         keys = np.empty(n, np.uint16)
         kernels_train.sort_keys(un, fr, self.res, keys)
         order = np.argsort(keys, kind="stable")  # a radix sort for 16-bit keys
@@ -98,16 +107,33 @@ class FusedStep:
         # Sorted, each thread's samples cover one stretch of the latent table: thread k owns
         # the rows up to its last, and rows it shares with earlier threads go to a buffer of
         # its own, added in afterwards (the table has 8 + 16 corners' worth of overlap).
-        spans = [kernels_train.row_span(un, order[cuts[k]:cuts[k + 1]], ky, self.res, keyframes)
-                 for k in range(self.threads)]
-        rows = self.gtab.shape[0]
+        rows, keyframes = self.gtab.shape[0], self.model.latent.shape[0]
         own = []
-        for k, (first, last) in enumerate(spans):
+        for k in range(self.threads):
+            first, last = kernels_train.row_span(un, order[cuts[k]:cuts[k + 1]], ky, self.res, keyframes)
             lo_k = 0 if k == 0 else own[-1][1] + 1
             hi_k = rows - 1 if k == self.threads - 1 else max(last, lo_k - 1)
             own.append((lo_k, hi_k, max(0, lo_k - first)))
-            if self.priv[k].shape[0] < own[-1][2]:
-                self.priv[k] = np.zeros((own[-1][2], self.gtab.shape[1]), np.float32)
+        return Batch(un, fr, ky, arr(wkey, empty_f), arr(tn, empty_f), order, cuts, own)
+
+    def __call__(self, batch: "Batch") -> tuple[float, float]:
+        """Set every parameter's .grad to d loss / d parameter for a planned batch, the loss
+        being the mean over its samples. Returns the mean loss and MSE."""
+        self._pack()
+        un, fr, ky, wk, tt, order, cuts, own = (batch.u, batch.frame, batch.key, batch.wkey, batch.tn,
+                                                batch.order, batch.cuts, batch.own)
+        n = un.shape[0]
+        vol = self.volume.detach().numpy()
+        lut = np.empty(0, np.float32)
+        if vol.dtype == np.float16:
+            vol, lut = vol.view(np.uint16), _HALF
+        vol = vol.reshape(-1)
+        tab = self.model.latent.detach().numpy().reshape(self.gtab.shape)
+        keyframes = self.model.latent.shape[0]
+        inv_n = np.float32(1.0 / n)
+        for k, (_, _, shared) in enumerate(own):
+            if self.priv[k].shape[0] < shared:
+                self.priv[k] = np.zeros((shared, self.gtab.shape[1]), np.float32)
 
         def run(k: int) -> None:
             lo_k, hi_k, shared = own[k]

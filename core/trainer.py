@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from .config import NetworkConfig
+from .cpu_pool import pool
 from .errors import NeuvolError
 from .model import FVSRN, trilinear_corners
 from .sampling import CellSampler, coarse_cells, density_weights
@@ -231,6 +232,12 @@ def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings,
     # pass is bound by memory bandwidth).
     opt = torch.optim.Adam(params, lr=s.lr, fused=True)
 
+    def next_batch():
+        """A batch's positions (and frames); planned for the fused step. Drawn in the order the
+        steps take them, so the random stream is the same whether or not it ran ahead."""
+        u, frame = draw.positions(batch)
+        return u, frame, fused.plan(u, frame, *draw.frame_inputs(frame)) if fused is not None else None
+
     best_state, best_loss, best_mse = None, math.inf, math.inf
     history: list[float] = []
     t0 = clock()
@@ -262,6 +269,7 @@ def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings,
             best_loss = math.inf
         total, total_mse, done = 0.0, 0.0, 0
         model.train()
+        upcoming = None
         for step in range(steps):
             stop, frac = before_step(epoch - 1 + step / steps)
             if stop is not None:
@@ -270,9 +278,10 @@ def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings,
             lr = _lr_at(s, frac)
             for g in opt.param_groups:
                 g["lr"] = lr
-            u, frame = draw.positions(batch)
+            u, frame, planned = upcoming.result() if upcoming is not None else next_batch()
+            upcoming = None
             if fused is not None:
-                step_loss, step_mse = fused(u, frame, *draw.frame_inputs(frame))
+                step_loss, step_mse = fused(planned)
             else:
                 diff = draw.predict(model, u, frame) - reference_at(vol_dev, u, frame, value_range)
                 loss = diff.abs().mean() if s.loss == "l1" else (diff * diff).mean()
@@ -281,10 +290,14 @@ def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings,
                 step_loss, step_mse = float(loss.detach()), float((diff.detach() ** 2).mean())
             if group is not None:
                 step_loss, step_mse = group.average_gradients(params, step_loss, step_mse)
+            if fused is not None and step + 1 < steps:  # the next draws and sort while Adam runs
+                upcoming = pool().submit(next_batch)
             opt.step()
             total += step_loss
             total_mse += step_mse
             done += 1
+        if upcoming is not None:  # drawn for a step a stop request cancelled
+            upcoming.result()
         if done == 0:  # stopped before this epoch trained anything
             epoch -= 1
             break

@@ -75,7 +75,7 @@ def test_step_matches_autograd(cfg, loss):
     u = _positions(1000)
     want_loss, want_mse, grads = _autograd(model, vol, value_range, loss, u)
     step = FusedStep(model, vol, value_range, loss, threads=2)
-    got_loss, got_mse = step(u)
+    got_loss, got_mse = step(step.plan(u))
     assert got_loss == pytest.approx(want_loss, rel=1e-5) and got_mse == pytest.approx(want_mse, rel=1e-5)
     _assert_matches(model, grads)
 
@@ -88,7 +88,8 @@ def test_every_kept_dtype_is_its_own_target(dtype):
     vol, value_range = _volume(dtype)
     u = _positions(700)
     want_loss, _, grads = _autograd(model, vol, value_range, "l2", u)
-    got_loss, _ = FusedStep(model, vol, value_range, "l2", threads=1)(u)
+    step = FusedStep(model, vol, value_range, "l2", threads=1)
+    got_loss, _ = step(step.plan(u))
     assert got_loss == pytest.approx(want_loss, rel=1e-5)
     _assert_matches(model, grads)
 
@@ -110,7 +111,8 @@ def test_keyframed_sequence_matches_autograd(threads):
     wkey[key == 2] = 0.0  # the last keyframe has no successor
     tn = torch.from_numpy(rng.random(n).astype(np.float32))
     want_loss, want_mse, grads = _autograd(model, vol, value_range, "l1", u, frame, key, wkey, tn)
-    got_loss, got_mse = FusedStep(model, vol, value_range, "l1", threads)(u, frame, key, wkey, tn)
+    step = FusedStep(model, vol, value_range, "l1", threads)
+    got_loss, got_mse = step(step.plan(u, frame, key, wkey, tn))
     assert got_loss == pytest.approx(want_loss, rel=1e-5) and got_mse == pytest.approx(want_mse, rel=1e-5)
     _assert_matches(model, grads)
 
@@ -123,7 +125,7 @@ def test_same_batch_same_gradients_bit_for_bit():
     for _ in range(2):
         step = FusedStep(model, vol, value_range, "l1", threads=2)
         for _ in range(2):  # a step reuses its buffers: nothing of the last one may leak in
-            step(u)
+            step(step.plan(u))
             runs.append([p.grad.clone() for p in model.parameters()])
     for other in runs[1:]:
         assert all(torch.equal(a, b) for a, b in zip(runs[0], other))
