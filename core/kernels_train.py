@@ -210,8 +210,8 @@ def train_step(u, order, key, wkey, tn, frame, vol, dims, lut, lo, inv, m, res, 
     values of a uint16-viewed float16 volume (else empty); the target is (value - lo)·inv.
     tab: the latent grids (keyframes·texels, F) float32. w / wt: every layer's (out, in) /
     (in, out) matrix row-major, one after the other; layout (L, 4): out, in, offset into w and wt,
-    offset into b. l2: squared error (else absolute); inv_n: 1 / the whole batch (all threads
-    and ranks), the loss being a mean over it.
+    offset into b. l2: squared error (else absolute); inv_n: 1 / the size of the whole batch
+    (all threads' shares): the loss is its mean.
     """
     n = order.size
     gw[:] = 0
