@@ -73,19 +73,23 @@ def _encode_tile(u, s0, n, tn, m, res, tab, tscale, toff, h):
     for t in range(T):
         s = min(s0 + t, n - 1)
         h[0, t], h[1, t], h[2, t], h[3, t] = u[s, 0], u[s, 1], u[s, 2], tn
+    # Rows are views indexed by loop counters: a computed row index (4 + k) makes numba check it
+    # for negative wrap-around in every lane, which keeps LLVM from vectorising the loop.
+    sines, cosines = h[4:4 + m], h[4 + m:4 + 2 * m]
     for k in range(m):  # feature k: axis k % 3, octave k // 3; one lane loop each, so it vectorises
-        ax = k % 3
         octave = np.float32(1 << (k // 3 + 1))
+        p, sk, ck = h[k % 3], sines[k], cosines[k]
         for t in range(T):
             # sin(2π 2^j p) = sinpi(r), r = 2^(j+1) p mod 2: exact in float32 (docs/model.md),
             # so every octave is accurate, as in the trainer and the kernels' sincospif.
-            r = h[ax, t] * octave
+            r = p[t] * octave
             r = r - np.float32(2.0) * np.floor(r * np.float32(0.5))
             a = np.float32(np.pi) * r
-            h[4 + k, t] = _sin(a)
-            h[4 + m + k, t] = _sin(a + np.float32(np.pi / 2))
+            sk[t] = _sin(a)
+            ck[t] = _sin(a + np.float32(np.pi / 2))
     if nfeat == 0:
         return
+    latent = h[base:base + nfeat]
     z = np.empty(nfeat, np.float32)  # one sample's features, contiguous while the 8 corners add up
     rows = np.empty(8, np.int64)
     weights = np.empty(8, np.float32)
@@ -97,7 +101,7 @@ def _encode_tile(u, s0, n, tn, m, res, tab, tscale, toff, h):
         ix = min(np.int64(gx), irx - 2)
         iy = min(np.int64(gy), iry - 2)
         iz = min(np.int64(gz), res[2] - 2)
-        fx, fy, fz = gx - np.float32(ix), gy - np.float32(iy), gz - np.float32(iz)  # float32: an int64 would promote to float64
+        fx, fy, fz = gx - np.float32(ix), gy - np.float32(iy), gz - np.float32(iz)  # not int64: float64
         b0 = (iz * iry + iy) * irx + ix
         for k in range(8):
             dx, dy, dz = k & 1, (k >> 1) & 1, (k >> 2) & 1
@@ -114,7 +118,7 @@ def _encode_tile(u, s0, n, tn, m, res, tab, tscale, toff, h):
                 acc += weights[k] * tab[rows[k], g]
             z[g] = acc
         for g in range(nfeat):
-            h[base + g, t] = toff[g] + tscale[g] * z[g]
+            latent[g, t] = toff[g] + tscale[g] * z[g]
 
 
 @njit(inline="always", fastmath=True)
