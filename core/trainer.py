@@ -7,14 +7,18 @@ frames, whose latent grid is the time-interpolation of its two keyframes' grids,
 schedule follows the larger of epoch progress and time progress (updated every step), so a
 time-limited run still anneals and ends on time. The best epoch's weights are kept, so stopping early (time limit or cancel) never loses
 a better model.
+
+On a CPU the step itself (forward, loss, backward) is one fused numba kernel per thread
+(core/fused_step.py, docs/training.md); on a GPU it is autograd of core/model.py. Everything
+around the step, here, is the same for both.
 """
 from __future__ import annotations
 
 import copy
 import math
-from contextlib import contextmanager
 import os
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Callable
 
