@@ -91,13 +91,24 @@ def compare_render(device, asset, time=None, fp32_accum=True, size=(40, 28), **s
     assert ref.rgba[..., 3].max() > 0.3, "the view must show the volume"
     quality = psnr(ref.rgba, gpu.rgba)
     assert quality >= 40.0, f"{settings}: {quality:.1f} dB"
-    assert np.array_equal(np.isinf(ref.depth), np.isinf(gpu.depth)), "the same pixels reach the depth threshold"
-    hit = np.isfinite(ref.depth)
+    # DVR depth is where the opacity reaches depth_threshold: a pixel whose whole opacity ends
+    # within rounding of it (measured: 0.09999 against 0.10011) may reach it in one only, or
+    # far along the ray in one, where its opacity creeps past the threshold.
+    rs = RenderSettings(**settings)
+    grazing = (np.abs(ref.rgba[..., 3] - rs.depth_threshold) <= 2e-3) if rs.mode == "dvr" else np.zeros_like(ref.depth, bool)
+    assert grazing.mean() < 0.02
+    assert np.array_equal(np.isinf(ref.depth)[~grazing], np.isinf(gpu.depth)[~grazing]), \
+        "the same pixels reach the depth threshold"
+    hit = np.isfinite(ref.depth) & ~grazing
     step = RenderSettings(**settings).step * float(np.linalg.norm(box[:3, :3], axis=0).max()) / min(asset.dims)
     miss = np.abs(gpu.depth[hit] - ref.depth[hit])
     # A sample whose value sits within rounding of the threshold (DVR opacity, iso value) is taken
-    # one step earlier or later; elsewhere iso's bisection agrees far below a step.
-    assert miss.max() <= 1.01 * step
+    # one step earlier or later; elsewhere iso's bisection agrees far below a step. A ray whose
+    # opacity (DVR) or field (iso) runs along the threshold for many steps crosses it far apart in
+    # the two (measured on the snake asset: one pixel of 184, 7.4 steps; one of 139 in iso): at
+    # most 1 % of the pixels.
+    far = miss > 1.01 * step
+    assert far.sum() <= 0.01 * hit.sum(), f"{far.sum()} of {hit.sum()} pixels more than a step apart"
     if settings.get("mode") == "iso":
         assert np.median(miss) <= 0.05 * step
     return quality
