@@ -21,14 +21,12 @@ TWO_PI = 2.0 * np.pi
 
 
 @njit(inline="always", fastmath=True)
-def _reduce(x):
-    """x mod 2π into [-π, π]."""
-    return x - np.float32(TWO_PI) * np.floor(x * np.float32(1.0 / TWO_PI) + np.float32(0.5))
-
-
-@njit(inline="always", fastmath=True)
-def _sin_folded(x):
-    """sin x for x in [-π/2, π/2]: odd Taylor polynomial of degree 11."""
+def _sin(x):
+    # reduce to [-pi, pi], fold to [-pi/2, pi/2], odd Taylor polynomial of degree 11
+    x = x - np.float32(TWO_PI) * np.floor(x * np.float32(1.0 / TWO_PI) + np.float32(0.5))
+    hp = np.float32(np.pi / 2)
+    x = np.float32(np.pi) - x if x > hp else x
+    x = -np.float32(np.pi) - x if x < -hp else x
     x2 = x * x
     p = np.float32(-2.5052108e-08)
     p = p * x2 + np.float32(2.7557319e-06)
@@ -36,26 +34,6 @@ def _sin_folded(x):
     p = p * x2 + np.float32(8.3333333e-03)
     p = p * x2 + np.float32(-1.6666667e-01)
     return x + x * x2 * p
-
-
-@njit(inline="always", fastmath=True)
-def _sin(x):
-    # reduce to [-pi, pi], fold to [-pi/2, pi/2]
-    x = _reduce(x)
-    hp = np.float32(np.pi / 2)
-    x = np.float32(np.pi) - x if x > hp else x
-    x = -np.float32(np.pi) - x if x < -hp else x
-    return _sin_folded(x)
-
-
-@njit(inline="always", fastmath=True)
-def _sincos(x):
-    """sin x and cos x from one range reduction: on [-π, π], cos x = sin(π/2 - |x|)."""
-    r = _reduce(x)
-    hp = np.float32(np.pi / 2)
-    f = np.float32(np.pi) - r if r > hp else r
-    f = -np.float32(np.pi) - f if f < -hp else f
-    return _sin_folded(f), _sin_folded(hp - abs(r))
 
 
 @njit(inline="always", fastmath=True)

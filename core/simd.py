@@ -275,8 +275,8 @@ gemm8x1 = _gemm(GEMM_ROWS, 1)  # 16 columns: what is left of a row after blocks 
 
 
 def _vector_sincos(builder, v, cos: bool):
-    """sin v (and cos v) of a float vector as kernels_cpu._sin / _sincos compute them: one range
-    reduction to [-π, π], a fold to [-π/2, π/2], the degree-11 polynomial."""
+    """sin v (and cos v) of a float vector as kernels_cpu._sin computes sin: one range reduction
+    to [-π, π], a fold to [-π/2, π/2], the degree-11 polynomial; on [-π, π], cos v = sin(π/2 - |v|)."""
     vec = v.type
 
     def splat(c):
