@@ -48,9 +48,7 @@ class Evaluator:
         self.w = np.concatenate([np.asarray(w, np.float32).ravel() for w in asset.weights])
         self.wt = np.concatenate([np.asarray(w, np.float32).T.ravel() for w in asset.weights])
         self.b = np.concatenate([np.asarray(b, np.float32).ravel() for b in asset.biases])
-        sizes = [o * i for o, i in shapes]
-        self.layout = np.array([(o, i, sum(sizes[:k]), sum(s[0] for s in shapes[:k]))
-                                for k, (o, i) in enumerate(shapes)], dtype=np.int64)
+        self.layout = kernels_cpu.layer_layout(shapes)
         # Latent tables (texels, F): the quantised bytes themselves (decoded after interpolation,
         # like the CUDA texture path), and float copies only to blend keyframes in time.
         f = cfg.latent_features

@@ -16,7 +16,7 @@ import torch
 
 from . import kernels_train
 from .cpu_pool import pool
-from .kernels_cpu import ACT_IDS
+from .kernels_cpu import ACT_IDS, layer_layout
 from .model import FVSRN
 
 _HALF = np.arange(1 << 16, dtype=np.uint16).view(np.float16).astype(np.float32)
@@ -54,10 +54,8 @@ class FusedStep:
         self.dims = np.array(volume.shape[:0:-1], dtype=np.int64)  # (X, Y, Z)
         layers = list(model.layers)
         shapes = [(layer.out_features, layer.in_features) for layer in layers]
-        sizes = [o * i for o, i in shapes]
-        self.layout = np.array([(o, i, sum(sizes[:k]), sum(s[0] for s in shapes[:k]))
-                                for k, (o, i) in enumerate(shapes)], dtype=np.int64)
-        self.w = np.empty(sum(sizes), np.float32)
+        self.layout = layer_layout(shapes)
+        self.w = np.empty(sum(o * i for o, i in shapes), np.float32)
         self.wt = np.empty_like(self.w)
         self.b = np.empty(sum(o for o, _ in shapes), np.float32)
         self.threads = max(1, threads)

@@ -20,6 +20,14 @@ ACT_IDS = {"snakealt": 0, "snake": 1, "sine": 2, "relu": 3}
 TWO_PI = 2.0 * np.pi
 
 
+def layer_layout(shapes: list[tuple[int, int]]) -> np.ndarray:
+    """The kernels' (L, 4) layout of the layers' (out, in) shapes, output layer last: out, in,
+    offset of the matrix in the packed weights (and of its transpose), offset of the biases."""
+    sizes = [o * i for o, i in shapes]
+    return np.array([(o, i, sum(sizes[:k]), sum(s[0] for s in shapes[:k])) for k, (o, i) in enumerate(shapes)],
+                    dtype=np.int64)
+
+
 @njit(inline="always", fastmath=True)
 def _sin(x):
     # reduce to [-pi, pi], fold to [-pi/2, pi/2], odd Taylor polynomial of degree 11
