@@ -2,9 +2,10 @@
 
 Training needs PyTorch, which Blender's Python lacks, so it runs in the *Training Python* of the
 preferences (Blender's own when that is empty). That interpreter needs Python 3.11, torch and
-numpy; numba and llvmlite, which the CPU evaluator needs too, come from the extension's bundled
-wheels: Blender imports them from its extensions' site-packages, which another interpreter does
-not see, so the training process is handed exactly those two folders (`HANDED`). OpenVDB is not
+numpy; numba and llvmlite, which the CPU evaluator needs too, and constriction, which writes the
+asset's coded grids, come from the extension's bundled wheels: Blender imports them from its
+extensions' site-packages, which another interpreter does not see, so the training process is
+handed exactly those folders (`HANDED`). OpenVDB is not
 needed there: VDB sources are handed over as `.npz` files written with Blender's own OpenVDB
 (`training_input.py`).
 
@@ -27,7 +28,7 @@ import bpy
 from .package import ROOT_DIR, ROOT_PACKAGE
 from .training import check_python
 
-HANDED = ("numba", "llvmlite")
+HANDED = ("numba", "llvmlite", "constriction")
 SETUP_HINT = ("Set Preferences › Add-ons › neuvol › Training Python to a Python 3.11 with torch and numpy "
               "(docs/blender.md, Training Python)")
 

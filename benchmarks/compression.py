@@ -6,7 +6,9 @@
 For every volume and target ratio each method gets the same byte budget, voxel bytes of the
 source in its own dtype / ratio, and is scored with the same PSNR (baselines.psnr) on its
 reconstruction at voxel centres; fV-SRN is scored on its asset as saved, decoded by the numpy
-evaluator. Prints a markdown table and writes results.md, results.json and results.png.
+evaluator. fV-SRN runs as `fv-srn` (the default: rate-trained grids, bits per value chosen by the
+rate–distortion search) and, on request, `fv-srn plain` (8-bit grids without a rate term, asset
+format 1's method). Prints a markdown table and writes results.md, results.json and results.png.
 """
 from __future__ import annotations
 
@@ -28,6 +30,8 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = REPO / ".." / "shared" / "data" / "volumes"
 DEFAULT_VOLUMES = ["engine", "bonsai", "heptane", "mni152_2009", "hydrogen", "cth_pressure"]
 FVSRN = "fv-srn"
+FVSRN_PLAIN = "fv-srn plain"  # 8-bit min/max grids without a rate term: asset format 1's method
+FVSRN_METHODS = {FVSRN: "auto", FVSRN_PLAIN: "plain"}
 
 
 def find_volume(data_dir: Path, name: str) -> Path:
@@ -45,20 +49,27 @@ def load_volume(path: Path):
     return read_volume(str(path))
 
 
-def run_fvsrn(volume, ratio: float, time_limit: float) -> dict:
+def run_fvsrn(volume, ratio: float, time_limit: float, latent_bits: str = "auto") -> dict:
     from neuvol.core.asset import load_asset_bytes
     from neuvol.core.compress import CompressSettings, compress
     from neuvol.core.evaluator import decode
 
     start = time.perf_counter()
-    result = compress(volume, CompressSettings(ratio=ratio, time_limit=time_limit, seed=0))
+    result = compress(volume, CompressSettings(ratio=ratio, time_limit=time_limit, seed=0, latent_bits=latent_bits))
     seconds = time.perf_counter() - start
-    recon = decode(load_asset_bytes(result.asset_bytes))
+    load_start = time.perf_counter()
+    asset = load_asset_bytes(result.asset_bytes)
+    load_ms = (time.perf_counter() - load_start) * 1e3
+    recon = decode(asset)
+    coding = asset.header.get("latent_coding")
+    grid = "x".join(map(str, asset.config.latent_res))
+    how = f"grid {grid}, {coding['bits_per_value']:.2f} bits/value" if coding else f"grid {grid}, 8-bit"
     return {
         "nbytes": len(result.asset_bytes),
         "psnr_db": psnr(volume.data, recon),
         "seconds": seconds,
-        "detail": f"{result.epochs} epochs, {result.train_seconds:.0f} s training",
+        "load_ms": load_ms,
+        "detail": f"{how}, {result.epochs} epochs, {result.train_seconds:.0f} s training, load {load_ms:.0f} ms",
         "codec_psnr_db": result.psnr_db,
         "codec_ratio": result.ratio,
     }
@@ -152,7 +163,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
     parser.add_argument("--baselines-only", action="store_true", help="skip fV-SRN")
-    parser.add_argument("--methods", nargs="+", choices=[FVSRN, *BASELINES],
+    parser.add_argument("--methods", nargs="+", choices=[*FVSRN_METHODS, *BASELINES],
                         help="subset of methods (default: all)")
     parser.add_argument("--previous", type=Path,
                         help="results.json of an earlier run: its rows are kept and not run again")
@@ -160,7 +171,7 @@ def main(argv: list[str] | None = None) -> None:
 
     methods = args.methods or [FVSRN, *BASELINES]
     if args.baselines_only:
-        methods = [m for m in methods if m != FVSRN]
+        methods = [m for m in methods if m not in FVSRN_METHODS]
     args.out.mkdir(parents=True, exist_ok=True)
 
     rows: list[dict] = json.loads(args.previous.read_text()) if args.previous else []
@@ -174,11 +185,11 @@ def main(argv: list[str] | None = None) -> None:
                 row = {"volume": name, "shape_zyx": list(data.shape), "dtype": str(data.dtype),
                        "source_bytes": int(volume.nbytes), "target_ratio": ratio,
                        "target_bytes": target, "method": method}
-                if method != FVSRN and ratio > BASELINES[method].max_ratio or (name, ratio, method) in done:
+                if method not in FVSRN_METHODS and ratio > BASELINES[method].max_ratio or (name, ratio, method) in done:
                     continue
                 try:
-                    if method == FVSRN:
-                        row.update(run_fvsrn(volume, ratio, args.time_limit))
+                    if method in FVSRN_METHODS:
+                        row.update(run_fvsrn(volume, ratio, args.time_limit, FVSRN_METHODS[method]))
                     else:
                         row.update(run_baseline(method, data, target))
                     row["ratio"] = volume.nbytes / row["nbytes"]

@@ -2,9 +2,10 @@
 decode it (docs/asset-format.md is the byte-level specification).
 
 Loading never executes code (no pickle, no torch.load): a fixed binary prefix, a zlib-compressed
-JSON header and raw little-endian arrays, each size validated against the file before anything is
-allocated and each section checked with CRC-32. Saving is atomic, so a failed save keeps the
-previous asset.
+JSON header and little-endian arrays, raw or (format 2) entropy-coded (core/section_coding.py),
+each size validated against the file before anything is allocated and each section checked with
+CRC-32. Version 1 files (raw sections only) keep loading. Saving is atomic, so a failed save keeps
+the previous asset.
 """
 from __future__ import annotations
 
@@ -22,14 +23,19 @@ from .atomic import atomic_write_bytes
 from .bricks import BrickGrid, brick_grid_shape
 from .config import NetworkConfig
 from .errors import NeuvolError
+from . import section_coding
 
 MAGIC = b"NVOL\x00\r\n\x1a"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 PREFIX = struct.Struct("<8sIII")  # magic, version, header bytes, header crc32
 MAX_HEADER_BYTES = 1 << 20
 MAX_SECTIONS = 4096
 MAX_VOXELS = 1 << 31  # the largest source (and decode) neuvol handles: 2048 x 1024 x 1024
 DTYPES = {"float16": np.float16, "float32": np.float32, "uint8": np.uint8}
+# What the coded sections of one file may expand to: a small hostile file cannot claim more.
+MAX_DECODED_BYTES = 1 << 30
+RANS = "rans"
 
 
 @dataclass
@@ -57,6 +63,22 @@ class LatentGrid:
         q = np.rint((v - lo[:, None, None, None]) / (hi - lo)[:, None, None, None] * 255.0)
         return cls(np.clip(q, 0, 255).astype(np.uint8), lo.astype(np.float32), hi)
 
+    @classmethod
+    def on_steps(cls, values: np.ndarray, step: float) -> "LatentGrid":
+        """Float (F, Rz, Ry, Rx) rounded to multiples of `step`, as quantisation-aware training
+        shows them to the network (core/latent_rate.py). Channel f's levels are a window of 256
+        steps from lo[f] (hi = lo + 255·step, so decoding is the same as for min/max grids);
+        a channel spread wider (never seen in training) keeps the 256 around its median."""
+        q = np.rint(np.asarray(values, dtype=np.float64) / step)
+        if q.size == 0:
+            return cls(q.astype(np.uint8), np.zeros(q.shape[0], np.float32), np.zeros(q.shape[0], np.float32))
+        qmin, qmax = q.min(axis=(1, 2, 3)), q.max(axis=(1, 2, 3))
+        centre = np.rint(np.median(q.reshape(q.shape[0], -1), axis=1)) - 127
+        base = np.where(qmax - qmin <= 255, qmin, np.clip(centre, qmin, qmax - 255))
+        q8 = np.clip(q - base[:, None, None, None], 0, 255).astype(np.uint8)
+        lo = (base * step).astype(np.float32)
+        return cls(q8, lo, (lo + np.float32(255 * step)).astype(np.float32))
+
 
 @dataclass
 class Asset:
@@ -77,6 +99,7 @@ class Asset:
     index_to_world: np.ndarray = field(default_factory=lambda: np.eye(4))
     bricks: BrickGrid | None = None
     header: dict = field(default_factory=dict)
+    format_version: int = FORMAT_VERSION  # of the file it was read from (saving writes the current one)
 
     def normalised_to_world(self) -> np.ndarray:
         """4x4 from normalised [0, 1]^3 box coordinates to world (voxel centres at (i + .5) / N)."""
@@ -102,13 +125,25 @@ def _sections(asset: Asset) -> list[tuple[str, np.ndarray]]:
     return out
 
 
+def _channels(name: str, shape: tuple[int, ...]) -> int:
+    """How many rows a coded uint8 section is coded in: a latent grid's features each have
+    their own statistics; a brick grid is one channel."""
+    return shape[0] if name.startswith("grid") else 1
+
+
 def _encode(asset: Asset) -> bytes:
     sections = _sections(asset)
     table, blobs, offset = [], [], 0
     for name, arr in sections:
         raw = np.ascontiguousarray(arr).astype(arr.dtype.newbyteorder("<"), copy=False).tobytes()
-        table.append({"name": name, "dtype": arr.dtype.name, "shape": list(arr.shape),
-                      "offset": offset, "nbytes": len(raw), "crc32": zlib.crc32(raw)})
+        entry = {"name": name, "dtype": arr.dtype.name, "shape": list(arr.shape)}
+        if arr.dtype == np.uint8 and arr.size and _channels(name, arr.shape) <= section_coding.MAX_CHANNELS:
+            coded = section_coding.encode(arr.reshape(_channels(name, arr.shape), -1))
+            if len(coded) < len(raw):  # a tiny or noise-like section stays raw
+                raw = coded
+                entry["coding"] = RANS
+        entry.update({"offset": offset, "nbytes": len(raw), "crc32": zlib.crc32(raw)})
+        table.append(entry)
         blobs.append(raw)
         offset += len(raw)
     header = dict(asset.header)
@@ -156,8 +191,9 @@ def load_asset_bytes(data: bytes, name: str = "<asset>") -> Asset:
     magic, version, hlen, hcrc = PREFIX.unpack_from(data)
     if magic != MAGIC:
         raise bad("wrong magic bytes (not an .nvol file)")
-    if version != FORMAT_VERSION:
-        raise bad(f"format version {version} is not supported (this neuvol reads version {FORMAT_VERSION})")
+    if version not in READABLE_VERSIONS:
+        raise bad(f"format version {version} is not supported (this neuvol reads versions 1 and 2; "
+                  "a newer neuvol wrote it?)")
     if hlen > MAX_HEADER_BYTES or PREFIX.size + hlen > len(data):
         raise bad(f"header size {hlen} exceeds the file ({len(data)} bytes; truncated?)")
     packed = data[PREFIX.size:PREFIX.size + hlen]
@@ -176,19 +212,19 @@ def load_asset_bytes(data: bytes, name: str = "<asset>") -> Asset:
     if not isinstance(header, dict) or header.get("format") != "neuvol":
         raise bad("header is not a neuvol header")
     try:
-        return _decode(header, memoryview(data)[PREFIX.size + hlen:], bad)
+        return _decode(header, memoryview(data)[PREFIX.size + hlen:], bad, version)
     except NeuvolError:
         raise
     except (KeyError, TypeError, ValueError, IndexError, OverflowError) as e:
         raise bad(f"header field missing or malformed ({type(e).__name__}: {e})") from None
 
 
-def _decode(header: dict, body: memoryview, bad) -> Asset:
+def _decode(header: dict, body: memoryview, bad, version: int) -> Asset:
     table = header["sections"]
     if not isinstance(table, list) or len(table) > MAX_SECTIONS:
         raise bad("section table malformed")
     arrays: dict[str, np.ndarray] = {}
-    expected = 0
+    expected, decoded = 0, 0
     for s in table:
         dtype = DTYPES.get(s["dtype"])
         if dtype is None:
@@ -197,14 +233,29 @@ def _decode(header: dict, body: memoryview, bad) -> Asset:
         if any(n < 0 for n in shape) or len(shape) > 5:
             raise bad(f"section {s['name']!r} has an invalid shape {shape}")
         nbytes, offset = int(s["nbytes"]), int(s["offset"])
-        if math.prod(shape) * np.dtype(dtype).itemsize != nbytes:  # exact: int64 would wrap (and warn)
+        size = math.prod(shape) * np.dtype(dtype).itemsize  # exact: int64 would wrap (and warn)
+        coding = s.get("coding", "raw") if version >= 2 else "raw"
+        if coding not in ("raw", RANS) or (coding == RANS and (dtype != np.uint8 or not size)):
+            raise bad(f"section {s['name']!r} has an unsupported coding {coding!r}")
+        if coding == "raw" and size != nbytes:
             raise bad(f"section {s['name']!r}: size {nbytes} does not match shape {shape}")
+        if coding == RANS:
+            decoded += size
+            if decoded > MAX_DECODED_BYTES:
+                raise bad(f"coded sections expand to over {MAX_DECODED_BYTES} bytes")
         if offset != expected or offset + nbytes > len(body):
             raise bad(f"section {s['name']!r} lies outside the file ({len(body)} data bytes; truncated?)")
         raw = body[offset:offset + nbytes]
         if zlib.crc32(raw) != int(s["crc32"]):
             raise bad(f"section {s['name']!r} checksum mismatch (file altered or damaged)")
-        arrays[s["name"]] = np.frombuffer(raw, dtype=np.dtype(dtype).newbyteorder("<")).astype(dtype).reshape(shape)
+        if coding == RANS:
+            rows = _channels(s["name"], shape)
+            try:
+                arrays[s["name"]] = section_coding.decode(raw, rows, size // rows).reshape(shape)
+            except NeuvolError as e:
+                raise bad(f"section {s['name']!r}: {e}") from None
+        else:
+            arrays[s["name"]] = np.frombuffer(raw, dtype=np.dtype(dtype).newbyteorder("<")).astype(dtype).reshape(shape)
         expected = offset + nbytes
     if expected != len(body):
         raise bad(f"{len(body) - expected} unexpected bytes after the last section")
@@ -252,4 +303,4 @@ def _decode(header: dict, body: memoryview, bad) -> Asset:
         raise bad(f"invalid value range {vr}")
     extra = {k: v for k, v in header.items() if k not in
              ("network", "keyframes", "value_range", "dims", "index_to_world", "brick_size", "sections")}
-    return Asset(cfg, weights, biases, grids, keyframes, vr, dims, m.reshape(4, 4), bricks, extra)
+    return Asset(cfg, weights, biases, grids, keyframes, vr, dims, m.reshape(4, 4), bricks, extra, version)

@@ -29,12 +29,29 @@ def choose_brick(dims: tuple[int, int, int], max_bytes: int | None) -> int:
     return BRICK_SIZES[-1]
 
 
+# A coded grid's own overhead per channel: its frequency table (a few dozen levels, zlib'd),
+# the rANS stream's final word and its share of the section's entry in the header.
+CODED_CHANNEL_BYTES = 48
+
+
+def fixed_bytes(base: NetworkConfig, dims: tuple[int, int, int], brick: int, keyframes: int = 1,
+                coded: bool = False) -> int:
+    """Everything but the latent values themselves: header, weights, per-channel ranges (and
+    coding overhead), brick grid (counted uncoded: coding only shrinks it)."""
+    per_channel = 8 + (CODED_CHANNEL_BYTES if coded else 0)
+    return (HEADER_RESERVE + 2 * base.parameter_count() + keyframes * base.latent_features * per_channel
+            + brick_grid_bytes(dims, brick))
+
+
 def fit_latent_res(base: NetworkConfig, dims: tuple[int, int, int], max_bytes: int, brick: int,
-                   keyframes: int = 1, source: str = "") -> NetworkConfig:
-    """The largest aspect-preserving latent grid for which the whole asset fits max_bytes."""
-    fixed = (HEADER_RESERVE + 2 * base.parameter_count() + keyframes * base.latent_features * 8
-             + brick_grid_bytes(dims, brick))
-    per_texel = keyframes * base.latent_features
+                   keyframes: int = 1, source: str = "", bits_per_value: float | None = None) -> NetworkConfig:
+    """The largest aspect-preserving latent grid for which the whole asset fits max_bytes:
+    with a byte per latent value, or, for a grid trained with a rate term, at the mean coded
+    `bits_per_value` its training is steered to."""
+    coded = bits_per_value is not None
+    fixed = fixed_bytes(base, dims, brick, keyframes, coded)
+    bytes_per_value = bits_per_value / 8 if coded else 1
+    per_texel = keyframes * base.latent_features * bytes_per_value
     budget = max_bytes - fixed
     where = f"{source}: " if source else ""
     if per_texel == 0:
@@ -42,12 +59,12 @@ def fit_latent_res(base: NetworkConfig, dims: tuple[int, int, int], max_bytes: i
             raise NeuvolError(f"{where}the network alone needs {fixed} bytes, more than the budget of {max_bytes}")
         return base
     if budget < per_texel * 8:
-        need = fixed + per_texel * 8
+        need = int(fixed + per_texel * 8 + 0.999)
         raise NeuvolError(
             f"{where}budget of {max_bytes} bytes is too small: the smallest asset for this network is "
             f"{need} bytes; lower --ratio or use a smaller network")
     x, y, z = dims
-    texels = budget // per_texel
+    texels = int(budget // per_texel)
 
     def res_for(scale: float) -> tuple[int, int, int]:
         return tuple(max(2, min(n, int(n * scale))) for n in (x, y, z))

@@ -131,7 +131,7 @@ def cmd_compress(args) -> int:
                                 sampling=args.sampling, seed=args.seed, device=args.device,
                                 threads=args.threads, keyframe_every=args.keyframe_every or 10,
                                 train_every=args.train_every or 1, memory_limit=memory_limit,
-                                full_evaluation=args.full_evaluation)
+                                full_evaluation=args.full_evaluation, latent_bits=args.latent_bits)
     snapshot = None
     if args.snapshot_every > 0 and (group is None or group.leader):
         from .snapshots import SnapshotWriter, snapshot_path
@@ -240,6 +240,8 @@ def _asset_summary(path: str, asset) -> dict:
         "network": asset.config.to_dict(),
         "source": src,
         "training": t,
+        "latent_coding": h.get("latent_coding"),
+        "format_version": asset.format_version,
         "created": h.get("created"),
     }
 
@@ -251,6 +253,31 @@ def _sequence_lines(s: dict) -> list[str]:
     f, k = seq["frames"], s["keyframes"]
     return [f"  sequence  {len(f)} frames {f[0]}-{f[-1]}, {len(seq['trained'])} trained, time encoding "
             f"{s['network']['time_encoding']}, keyframes at {', '.join(f'{t:g}' for t in k)}"]
+
+
+def _latent_bits(text: str) -> float | str:
+    if text in ("auto", "plain"):
+        return text
+    try:
+        bits = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected auto, plain or a number of bits, got {text!r}") from None
+    if not 0.05 <= bits <= 8:
+        raise argparse.ArgumentTypeError(f"bits per latent value must lie in [0.05, 8], got {bits:g}")
+    return bits
+
+
+def _latent_line(asset) -> list[str]:
+    c = asset.header.get("latent_coding")
+    if not isinstance(c, dict):
+        return ["  latent    8-bit min/max per channel"]
+    line = (f"  latent    rate-trained, {c.get('bits_per_value')} coded bits per value (target "
+            f"{c.get('target_bits_per_value')}), step {c.get('step')}")
+    search = c.get("search")
+    if isinstance(search, dict) and search.get("proxies"):
+        tried = ", ".join(f"{p.get('bits')} b {p.get('psnr_db')} dB" for p in search["proxies"] if isinstance(p, dict))
+        line += f"; chosen by search of {tried}"
+    return [line]
 
 
 def cmd_info(args) -> int:
@@ -266,6 +293,7 @@ def cmd_info(args) -> int:
         f"  quality   PSNR {s['psnr_db']} dB, max abs error {s['max_abs_error']}",
         f"  network   {n['hidden_layers']}x{n['channels']} {n['activation']}, latent grid "
         f"{'x'.join(map(str, n['latent_res']))}x{n['latent_features']}, {len(s['keyframes'])} keyframe(s)",
+    ] + _latent_line(asset) + [
         f"  training  {s['epochs']} epochs, {s['train_seconds']} s ({s['training'].get('stopped', '?')})",
     ] + _sequence_lines(s))
     _print(args, s, text)
@@ -503,6 +531,10 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--layers", type=int, default=3, help="hidden layers")
     n.add_argument("--latent-features", type=int, default=16)
     n.add_argument("--activation", choices=ACTIVATIONS, default="snakealt")
+    n.add_argument("--latent-bits", type=_latent_bits, default="auto", metavar="auto|plain|BITS",
+                   help="mean coded bits per latent value to train the grid for (quantisation-aware, with a rate "
+                        "term); auto: chosen by a short search under --ratio/--max-bytes (else 2); plain: 8-bit "
+                        "min/max grids without a rate term")
     c.add_argument("--progress", choices=("bar", "jsonl", "none"), default="bar",
                    help="bar on a terminal's stderr, or JSON lines on stdout for programs (which may "
                         "send 'stop' on stdin to stop early and keep the best model)")

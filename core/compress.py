@@ -10,6 +10,7 @@ not read) and a long sequence trains from a rotating working set of frames (core
 from __future__ import annotations
 
 import hashlib
+import time
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
@@ -17,18 +18,20 @@ from typing import Callable
 
 import numpy as np
 
+from . import section_coding
 from .asset import Asset, LatentGrid, load_asset_bytes
 from .bricks import brick_grid_bytes
 
 # How far the network may overshoot its voxel-centre values inside a brick (normalised units);
 # with none, skipping changed bonsai pixels by up to 1e-2.
 NETWORK_BRICK_MARGIN = 4.0 / 255.0
-from .budget import HEADER_RESERVE, choose_brick, fit_latent_res
+from .budget import HEADER_RESERVE, choose_brick, fit_latent_res, fixed_bytes
 from .config import NetworkConfig
 from .errors import NeuvolError
 from .memory import STEP_ALLOWANCE, default_limit, mib, network_training_bytes, peak_resident_bytes, resident_bytes
 from .metrics import psnr_from_mse
 from .quality import Quality, sequence_quality, volume_quality
+from .rd_search import DEFAULT_BITS, SEARCH_SHARE
 from .volume import Volume
 
 
@@ -57,6 +60,12 @@ class CompressSettings:
     train_every: int = 1  # sequences: train on every N-th frame (and every keyframe)
     memory_limit: int | None = None  # bytes; None: half the physical RAM (core/memory.py)
     full_evaluation: bool = False  # sequences: every voxel of every frame instead of a subsample
+    # Latent grid coding: "auto" (with a size target, the rate–distortion search of
+    # core/rd_search.py picks the coded bits per latent value; else its default), a number of
+    # mean coded bits per value to train for (quantisation-aware, core/latent_rate.py), or
+    # "plain": min/max 8-bit grids trained without a rate term (asset format 1's way).
+    latent_bits: float | str = "auto"
+    latent_step: float = 0.0625
 
 
 @dataclass
@@ -122,27 +131,136 @@ def _source_info(volume: Volume) -> dict:
 
 
 def build_asset(model, cfg: NetworkConfig, volume: Volume, value_range, header: dict,
-                keyframes: list[float] | None = None) -> Asset:
+                keyframes: list[float] | None = None, step: float | None = None) -> Asset:
     """Quantise a trained torch model into an Asset (fp16 weights, one uint8 grid per keyframe,
-    each with its own per-channel range). `volume` gives the box: a Volume or a VolumeSequence."""
+    each with its own per-channel range): grids trained with a rate term are rounded to their
+    `step`, others quantised between each channel's min and max. `volume` gives the box: a
+    Volume or a VolumeSequence."""
     weights = [l.weight.detach().cpu().numpy().astype(np.float16) for l in model.layers]
     biases = [l.bias.detach().cpu().numpy().astype(np.float16) for l in model.layers]
     rx, ry, rz = cfg.latent_res
     lat = model.latent.detach().cpu().numpy()  # (K, texels, F)
-    grids = [LatentGrid.quantise(k.T.reshape(cfg.latent_features, rz, ry, rx)) for k in lat]
+    planes = [k.T.reshape(cfg.latent_features, rz, ry, rx) for k in lat]
+    grids = [LatentGrid.quantise(p) if step is None else LatentGrid.on_steps(p, step) for p in planes]
     asset = Asset(cfg, weights, biases, grids, keyframes or [0.0], value_range, volume.dims,
                   np.asarray(volume.index_to_world, dtype=np.float64), None, header)
     return asset
 
 
-def _train_settings(settings: CompressSettings, resident_frames: int | None = None):
+def _train_settings(settings: CompressSettings, resident_frames: int | None = None, rate=None, spent: float = 0.0):
+    """`spent`: seconds of the time limit the rate–distortion search already took."""
     from .trainer import TrainSettings  # torch is imported only when training
 
     epochs = settings.epochs or (10**9 if settings.time_limit else 200)
-    return TrainSettings(epochs=epochs, time_limit=settings.time_limit, lr=settings.lr,
+    limit = None if settings.time_limit is None else max(settings.time_limit - spent, 0.05 * settings.time_limit)
+    return TrainSettings(epochs=epochs, time_limit=limit, lr=settings.lr,
                          loss=settings.loss, batch_size=settings.batch_size, sampling=settings.sampling,
                          seed=settings.seed, device=settings.device, threads=settings.threads,
-                         resident_frames=resident_frames)
+                         resident_frames=resident_frames, rate=rate)
+
+
+def _latent_bits(settings: CompressSettings) -> float | str | None:
+    """None for plain grids, else "auto" or the number of bits."""
+    b = settings.latent_bits
+    if b == "plain":
+        return None
+    if b == "auto":
+        return b
+    if isinstance(b, str) or not 0.05 <= b <= 8:
+        raise NeuvolError(f"--latent-bits must be auto, plain or a number of bits per value in [0.05, 8], got {b!r}")
+    return float(b)
+
+
+def _rate(bits: float | None, step: float, cfg: NetworkConfig, allowance: int | None, keyframes: int = 1):
+    """The rate term's settings: steered to the bits the budget leaves per latent value, or to
+    `bits` without a budget; None for plain 8-bit grids."""
+    from .latent_rate import RateSettings
+
+    if bits is None or not cfg.latent_features:
+        return None
+    if allowance is not None:
+        rx, ry, rz = cfg.latent_res
+        bits = 8 * allowance / (keyframes * cfg.latent_features * rx * ry * rz)
+    return RateSettings(step=step, bits_per_value=bits)
+
+
+def _sizer(settings: CompressSettings, dims, limit: int | None, brick: int, keyframes: int = 1,
+           source: str = "") -> Callable:
+    """bits (None: plain) -> (network config, RateSettings) that fit the size target."""
+    def sized(bits: float | None):
+        cfg = settings.network
+        if limit is None:
+            return cfg, _rate(bits, settings.latent_step, cfg, None, keyframes)
+        cfg = fit_latent_res(cfg, dims, limit, brick, keyframes=keyframes, source=source, bits_per_value=bits)
+        allowance = limit - fixed_bytes(cfg, dims, brick, keyframes, coded=bits is not None)
+        return cfg, _rate(bits, settings.latent_step, cfg, allowance, keyframes)
+    return sized
+
+
+def _scaled(progress: Callable | None, start: float, span: float) -> Callable | None:
+    """A trainer's progress as part [start, start + span] of the whole run's."""
+    if progress is None or (start, span) == (0.0, 1.0):
+        return progress
+    t0 = time.perf_counter()
+
+    def report(p):
+        frac = start + span * p.fraction
+        elapsed = time.perf_counter() - t0
+        progress(replace(p, fraction=frac, eta_s=elapsed / max(frac - start, 1e-9) * (1 - frac)))
+    return report
+
+
+def _choose_bits(settings: CompressSettings, sized: Callable, limit: int | None, fit: Callable,
+                 on_phase, should_stop):
+    """The rate–distortion search's Outcome (core/rd_search.py): without one, the fixed bits
+    (None: plain grids) and no proxies."""
+    from .rd_search import DEFAULT_BITS, Outcome, search
+
+    bits = _latent_bits(settings)
+    if bits != "auto":
+        return Outcome(bits)
+    if limit is None:
+        return Outcome(DEFAULT_BITS)
+    return search(_train_settings(settings), sized, fit, on_phase, should_stop)
+
+
+def _search_record(outcome) -> dict | None:
+    if not outcome.proxies:
+        return None
+    return {"chosen_bits_per_value": outcome.bits, "proxies": [vars(p) for p in outcome.proxies]}
+
+
+# Header bytes the quality record and the brick section's entry add after the grids are fitted.
+SEAL_RESERVE = 256
+
+
+def _coding_record(asset: Asset, result, rate, room: int | None, search: dict | None = None) -> dict:
+    """Fit the grids to the room the budget leaves them (if any) and describe how they were
+    trained and stored, for the header and `neuvol info`."""
+    stored = {"step": rate.step, "coarsened": 1.0} if room is None else _fit_grids(asset, result.model, rate.step, room)
+    values = sum(g.q.size for g in asset.grids)
+    coded = sum(len(section_coding.encode(g.q.reshape(g.q.shape[0], -1))) for g in asset.grids)
+    record = {"method": "rate", **stored, "target_bits_per_value": round(rate.bits_per_value, 4),
+              "bits_per_value": round(8 * coded / max(values, 1), 4), "lambda": result.rate["lambda"]}
+    if search is not None:
+        record["search"] = search
+    return record
+
+
+def _fit_grids(asset: Asset, model, step: float, max_bytes: int) -> dict:
+    """Grids rounded to `step`, coarsened in 1 % steps until the asset's bytes fit max_bytes:
+    training steers the coded size to the budget, but only on average, so the last few percent
+    are settled here. Returns how the grids were stored, for the header."""
+    cfg = asset.config
+    rx, ry, rz = cfg.latent_res
+    planes = [k.T.reshape(cfg.latent_features, rz, ry, rx) for k in model.latent.detach().cpu().numpy()]
+    scale = 1.0
+    while True:
+        asset.grids = [LatentGrid.on_steps(p, step * scale) for p in planes]
+        size = len(asset.to_bytes())
+        if size <= max_bytes or scale > 256:
+            return {"step": step * scale, "coarsened": round(scale, 4)}
+        scale *= 1.01
 
 
 def _resident_frames(frames, settings: CompressSettings, source: str, cfg: NetworkConfig,
@@ -230,16 +348,27 @@ def compress(volume: Volume, settings: CompressSettings,
     if not hi > lo:
         raise NeuvolError(f"{volume.source or 'volume'}: every voxel is {lo:g}; a constant volume has nothing to compress")
     limit = target_bytes(settings, volume.nbytes)
-    cfg = settings.network
     brick = choose_brick(volume.dims, limit)
-    if limit is not None:
-        cfg = fit_latent_res(cfg, volume.dims, limit, brick, source=volume.source)
     frames = TrainingFrames(1, volume.dims, lambda _: volume.data, value_range, volume.data.dtype)
+    sized = _sizer(settings, volume.dims, limit, brick, source=volume.source)
+
+    def proxy(cfg, ts, start, span):
+        return train(frames, cfg, ts, progress=_scaled(progress, start, span), should_stop=should_stop, group=group)
+    outcome = _choose_bits(settings, sized, limit, proxy, on_phase, should_stop)
+    stopped_in_search = outcome.best is not None and should_stop is not None and should_stop()
+    if stopped_in_search:  # keep the best proxy: a whole asset at the budget
+        cfg, rate, result = outcome.best
+    else:
+        cfg, rate = sized(outcome.bits)
+    step = rate.step if rate is not None else None
     resident, memory = _resident_frames(frames, settings, volume.source or "volume", cfg)
-    ts = _train_settings(settings, resident)
-    on_epoch = _snapshots(snapshot, lambda model: build_asset(model, cfg, volume, value_range, {}))
-    result = train(frames, cfg, ts, progress=progress, should_stop=should_stop, on_epoch=on_epoch, group=group,
-                   on_phase=on_phase)
+    if not stopped_in_search:
+        ts = _train_settings(settings, resident, rate, outcome.seconds)
+        on_epoch = _snapshots(snapshot, lambda model: build_asset(model, cfg, volume, value_range, {}, step=step))
+        share = 1.0 - SEARCH_SHARE if outcome.proxies else 1.0
+        result = train(frames, cfg, ts, progress=_scaled(progress, 1.0 - share, share), should_stop=should_stop,
+                       on_epoch=on_epoch, group=group, on_phase=on_phase)
+    search = _search_record(outcome)
     if group is not None and not group.leader:
         return None
     header = {
@@ -247,7 +376,10 @@ def compress(volume: Volume, settings: CompressSettings,
         "source": _source_info(volume),
         "training": _training_record(result, settings, group),
     }
-    asset = build_asset(result.model, cfg, volume, value_range, header)
+    asset = build_asset(result.model, cfg, volume, value_range, header, step=step)
+    if rate is not None:
+        room = None if limit is None else limit - brick_grid_bytes(volume.dims, brick) - SEAL_RESERVE
+        asset.header["latent_coding"] = _coding_record(asset, result, rate, room, search)
     _phase(on_phase, "evaluate", "every voxel (the empty-space bricks need the decoded field)")
     q, asset.bricks = volume_quality(asset, volume.data, value_range, brick, NETWORK_BRICK_MARGIN)
     span = hi - lo
@@ -310,18 +442,25 @@ def compress_sequence(seq, settings: CompressSettings, progress: Callable | None
         # No brick grid for sequences (renderers skip bricks only for single volumes), so the
         # budget is computed with the smallest brick grid added back.
         brick = 64
-        try:
-            cfg = fit_latent_res(cfg, seq.dims, limit - reserve + brick_grid_bytes(seq.dims, brick), brick,
-                                 keyframes=len(keys))
-        except NeuvolError:
-            raise NeuvolError(f"{seq.source}: budget of {limit} bytes is too small for {len(keys)} keyframe grids "
-                              f"and this network; lower --ratio, raise --keyframe-every or use a smaller network") from None
+        room = limit - reserve + brick_grid_bytes(seq.dims, brick)
+    else:
+        brick, room = 64, None
+    sized = _sizer(replace(settings, network=cfg), seq.dims, room, brick, len(keys))
     mine = trained if group is None else group.share(trained)
     times = FrameTimes(tuple(float(frames[i]) for i in mine), tuple(keys))
     data = TrainingFrames(len(mine), seq.dims, lambda j: seq.frame_data(mine[j]), (lo, hi), seq.dtype)
+    # The search would load the working set once per proxy: a sequence trains at the default rate.
+    bits = _latent_bits(settings)
+    bits = DEFAULT_BITS if bits == "auto" else bits
+    try:
+        cfg, rate = sized(bits)
+    except NeuvolError:
+        raise NeuvolError(f"{seq.source}: budget of {limit} bytes is too small for {len(keys)} keyframe grids "
+                          f"and this network; lower --ratio, raise --keyframe-every or use a smaller network") from None
+    step = rate.step if rate is not None else None
     resident, memory = _resident_frames(data, settings, seq.source, cfg, len(keys))
-    ts = _train_settings(settings, resident)
-    on_epoch = _snapshots(snapshot, lambda model: build_asset(model, cfg, seq, (lo, hi), {}, keys))
+    ts = _train_settings(settings, resident, rate)
+    on_epoch = _snapshots(snapshot, lambda model: build_asset(model, cfg, seq, (lo, hi), {}, keys, step=step))
     result = train(data, cfg, ts, progress=progress, should_stop=should_stop, times=times, on_epoch=on_epoch,
                    group=group, on_phase=on_phase)
     if group is not None and not group.leader:
@@ -334,7 +473,10 @@ def compress_sequence(seq, settings: CompressSettings, progress: Callable | None
                      "keyframe_every": settings.keyframe_every, "train_every": settings.train_every},
         "training": _training_record(result, settings, group),
     }
-    asset = build_asset(result.model, cfg, seq, (lo, hi), header, keys)
+    asset = build_asset(result.model, cfg, seq, (lo, hi), header, keys, step=step)
+    if rate is not None:
+        room = None if limit is None else limit - SEQUENCE_HEADER_RESERVE - SEQUENCE_HEADER_PER_FRAME * len(frames)
+        asset.header["latent_coding"] = _coding_record(asset, result, rate, room)
     how = "every voxel" if settings.full_evaluation else "a random subset of voxels"
     _phase(on_phase, "evaluate", f"{len(frames)} frames, {how}")
     q = sequence_quality(asset, frames, seq.frame_data, (lo, hi), settings.full_evaluation, settings.seed)

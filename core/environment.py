@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.metadata
 import json
 import platform
 import sys
@@ -28,18 +29,19 @@ class Report:
     torch: str | None = None
     torch_cuda: str | None = None  # the GPU torch trains on, None for CPU only
     numba: str | None = None
+    constriction: str | None = None  # the entropy coder every asset is written with
     openvdb: bool = False
     gpu_render: str | None = None  # the GPU the CUDA ray marcher would use
     problems: dict[str, str] = field(default_factory=dict)  # what -> one-line reason
 
     @property
     def can_train(self) -> bool:
-        return not {"numpy", "torch", "numba", "core"} & set(self.problems)
+        return not {"numpy", "torch", "numba", "constriction", "core"} & set(self.problems)
 
     def summary(self) -> str:
         """One line for a status bar or a preferences panel."""
         if not self.can_train:
-            what, why = next((k, v) for k, v in self.problems.items() if k in ("numpy", "torch", "numba", "core"))
+            what, why = next((k, v) for k, v in self.problems.items() if k in ("numpy", "torch", "numba", "constriction", "core"))
             return f"cannot train: {why}"
         device = f"CUDA on {self.torch_cuda}" if self.torch_cuda else "CPU only"
         return f"Python {self.python} · torch {self.torch} ({device}) · numba {self.numba}"
@@ -52,6 +54,15 @@ class Report:
         data = json.loads(text)
         data.pop("can_train", None)
         return cls(**data)
+
+
+def _has_metadata(name: str) -> bool:
+    """Whether the distribution's metadata is findable (a handed folder may carry only the module)."""
+    try:
+        importlib.metadata.version(name)
+        return True
+    except importlib.metadata.PackageNotFoundError:
+        return False
 
 
 def _one_line(exc: BaseException) -> str:
@@ -81,6 +92,9 @@ def report(package: str = __package__.rpartition(".")[0] or "neuvol") -> Report:
     numba = attempt("numba", lambda: importlib.import_module("numba"))
     if numba is not None:
         r.numba = numba.__version__
+    coder = attempt("constriction", lambda: importlib.import_module("constriction"))
+    if coder is not None:
+        r.constriction = importlib.metadata.version("constriction") if _has_metadata("constriction") else "present"
     if sys.version_info[:2] != PYTHON and "numba" in r.problems:
         r.problems["numba"] += (f" (this is Python {r.python}; the extension's numba is built for "
                                 f"Python {PYTHON[0]}.{PYTHON[1]})")
@@ -102,13 +116,14 @@ def report(package: str = __package__.rpartition(".")[0] or "neuvol") -> Report:
 def describe(r: Report) -> str:
     """The report for a terminal: one line per capability, with the reason when it is missing."""
     def line(what: str, value: str | None) -> str:
-        return f"  {what:10s} {value or 'no: ' + r.problems.get(what.lower().replace(' ', '_'), '?')}"
+        return f"  {what:12s} {value or 'no: ' + r.problems.get(what.lower().replace(' ', '_'), '?')}"
 
     training = (f"CUDA on {r.torch_cuda}" if r.torch_cuda else "CPU only") if r.can_train else None
     return "\n".join([
         f"Python {r.python} ({r.executable})",
         line("numpy", r.numpy), line("torch", r.torch), line("numba", r.numba),
-        f"  {'training':10s} {training or r.summary()}",
+        line("constriction", r.constriction),
+        f"  {'training':12s} {training or r.summary()}",
         line("OpenVDB", "yes" if r.openvdb else None), line("GPU render", r.gpu_render),
     ])
 

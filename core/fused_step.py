@@ -114,9 +114,11 @@ class FusedStep:
             own.append((lo_k, hi_k, max(0, lo_k - first)))
         return Batch(un, fr, ky, arr(wkey, empty_f), arr(tn, empty_f), order, cuts, own)
 
-    def __call__(self, batch: "Batch") -> tuple[float, float]:
+    def __call__(self, batch: "Batch", table: torch.Tensor | None = None) -> tuple[float, float]:
         """Set every parameter's .grad to d loss / d parameter for a planned batch, the loss
-        being the mean over its samples. Returns the mean loss and MSE."""
+        being the mean over its samples. Returns the mean loss and MSE. `table`: the latent
+        values the forward pass sees instead of the parameter's (quantisation-aware training,
+        core/latent_rate.py), their gradient going to the parameter unchanged."""
         self._pack()
         un, fr, ky, wk, tt, order, cuts, own = (batch.u, batch.frame, batch.key, batch.wkey, batch.tn,
                                                 batch.order, batch.cuts, batch.own)
@@ -126,7 +128,7 @@ class FusedStep:
         if vol.dtype == np.float16:
             vol, lut = vol.view(np.uint16), _HALF
         vol = vol.reshape(-1)
-        tab = self.model.latent.detach().numpy().reshape(self.gtab.shape)
+        tab = (self.model.latent if table is None else table).detach().numpy().reshape(self.gtab.shape)
         keyframes = self.model.latent.shape[0]
         inv_n = np.float32(1.0 / n)
         for k, (_, _, shared) in enumerate(own):

@@ -126,10 +126,12 @@ class FVSRN(nn.Module):
         tcol = t[:, None] if t is not None else torch.zeros_like(u[:, :1])
         return torch.cat([u, tcol, torch.sin(angle), torch.cos(angle)], dim=1)
 
-    def latent_at(self, u: torch.Tensor, key: torch.Tensor | None = None, wkey: torch.Tensor | None = None) -> torch.Tensor:
-        """Latent vectors (N, F) at u; for sequences, lerp keyframes key and key+1 with weight wkey."""
+    def latent_at(self, u: torch.Tensor, key: torch.Tensor | None = None, wkey: torch.Tensor | None = None,
+                  table: torch.Tensor | None = None) -> torch.Tensor:
+        """Latent vectors (N, F) at u; for sequences, lerp keyframes key and key+1 with weight wkey.
+        `table`: values to read instead of the parameter's (quantisation-aware training)."""
         idx, w = trilinear_corners(u, self.cfg.latent_res)
-        table = self.latent.reshape(-1, self.cfg.latent_features)
+        table = (self.latent if table is None else table).reshape(-1, self.cfg.latent_features)
         texels = self.latent.shape[1]
         if key is not None:
             nxt = (key[:, None] + 1).clamp(max=self.latent.shape[0] - 1)
@@ -138,10 +140,11 @@ class FVSRN(nn.Module):
         return _LatentInterp.apply(table, idx, w)
 
     def forward(self, u: torch.Tensor, t: torch.Tensor | None = None,
-                key: torch.Tensor | None = None, wkey: torch.Tensor | None = None) -> torch.Tensor:
+                key: torch.Tensor | None = None, wkey: torch.Tensor | None = None,
+                table: torch.Tensor | None = None) -> torch.Tensor:
         h = self.encode(u, t)
         if self.cfg.latent_features:
-            h = torch.cat([h, self.latent_at(u, key, wkey)], dim=1)
+            h = torch.cat([h, self.latent_at(u, key, wkey, table)], dim=1)
         for layer in self.layers[:-1]:
             h = activation(self.cfg.activation, layer(h))
         return self.layers[-1](h)[:, 0]

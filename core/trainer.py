@@ -28,6 +28,7 @@ import torch
 from .config import NetworkConfig
 from .cpu_pool import pool
 from .errors import NeuvolError
+from .latent_rate import LatentRate, RateSettings
 from .model import FVSRN, trilinear_corners
 from .sampling import CellSampler, coarse_cells, density_weights
 from .working_set import TrainingFrames, WorkingSet
@@ -53,6 +54,7 @@ class TrainSettings:
     device: str = "auto"
     threads: int | None = None
     resident_frames: int | None = None  # sequences: frames held at once (None: all); core/working_set.py
+    rate: RateSettings | None = None  # quantisation-aware latents with a rate term (core/latent_rate.py)
 
     def __post_init__(self) -> None:
         if self.loss not in LOSSES:
@@ -100,6 +102,7 @@ class TrainResult:
     samples_per_second: float
     stopped: str  # "epochs", "time limit" or "cancelled"
     history: list[float] = field(default_factory=list)
+    rate: dict | None = None  # quantisation-aware training: final λ and coded bits per latent value
 
 
 def resolve_device(name: str) -> torch.device:
@@ -235,6 +238,7 @@ def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings,
     # CPU than the default per-tensor loop; split over two threads it measured no faster (the
     # pass is bound by memory bandwidth).
     opt = torch.optim.Adam(params, lr=s.lr, fused=True)
+    rate = LatentRate(s.rate, model.latent, s.seed) if s.rate is not None and cfg.latent_features else None
 
     def next_batch():
         """A batch's positions (and frames); planned for the fused step. Drawn in the order the
@@ -279,24 +283,31 @@ def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings,
             if stop is not None:
                 stopped = stop
                 break
+            if step == 0:
+                first_frac = frac
             lr = _lr_at(s, frac)
             for g in opt.param_groups:
                 g["lr"] = lr
             u, frame, planned = upcoming.result() if upcoming is not None else next_batch()
             upcoming = None
+            table = rate.forward_table(frac) if rate is not None else None
             if fused is not None:
-                step_loss, step_mse = fused(planned)
+                step_loss, step_mse = fused(planned, table)
             else:
-                diff = draw.predict(model, u, frame) - reference_at(vol_dev, u, frame, value_range)
+                diff = draw.predict(model, u, frame, table) - reference_at(vol_dev, u, frame, value_range)
                 loss = diff.abs().mean() if s.loss == "l1" else (diff * diff).mean()
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 step_loss, step_mse = float(loss.detach()), float((diff.detach() ** 2).mean())
+            if rate is not None:
+                rate.add_gradient()
             if group is not None:
                 step_loss, step_mse = group.average_gradients(params, step_loss, step_mse)
             if fused is not None and step + 1 < steps:  # the next draws and sort while Adam runs
                 upcoming = pool().submit(next_batch)
             opt.step()
+            if rate is not None:
+                rate.control()
             total += step_loss
             total_mse += step_mse
             done += 1
@@ -308,7 +319,12 @@ def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings,
         samples += done * batch * ranks
         ep_loss, ep_mse = total / done, total_mse / done
         history.append(ep_loss)
-        if ep_loss < best_loss:
+        # With a rate term, only epochs trained on the rounded grid, at the size the budget
+        # allows, are candidates (an early epoch is better only by spending more bits).
+        candidate = rate is None or first_frac >= s.rate.hard_from
+        if rate is not None and not candidate:
+            best_loss = math.inf
+        if candidate and ep_loss < best_loss:
             best_loss, best_mse = ep_loss, ep_mse
             best_state = copy.deepcopy(model.state_dict())
         elapsed = clock() - t0
@@ -327,10 +343,14 @@ def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings,
                 sampler.set_weights(density_weights(vol_dev, cells, value_range))
     if best_state is not None:
         model.load_state_dict(best_state)
+    elif history:  # no candidate epoch (a rate-trained run stopped early): the last one's numbers
+        best_loss, best_mse = history[-1], ep_mse
     seconds = clock() - t0
     model.eval()
+    summary = None if rate is None else {"lambda": rate.lam, "bits_per_value": rate.bits_per_value,
+                                         "step": s.rate.step}
     return TrainResult(model.cpu(), epoch, seconds, best_loss, _psnr(best_mse),
-                       samples / max(seconds, 1e-9), stopped, history)
+                       samples / max(seconds, 1e-9), stopped, history, summary)
 
 
 def _fused_step(model: FVSRN, working: WorkingSet, value_range, loss: str, device):
@@ -393,11 +413,12 @@ class _Draws:
         key, wkey, tn = (k[which] for k in self.keys)
         return key, wkey, tn if self.direct else None
 
-    def predict(self, model: FVSRN, u: torch.Tensor, frame: torch.Tensor | None) -> torch.Tensor:
+    def predict(self, model: FVSRN, u: torch.Tensor, frame: torch.Tensor | None,
+                table: torch.Tensor | None = None) -> torch.Tensor:
         if frame is None:
-            return model(u)
+            return model(u, table=table)
         key, wkey, tn = self.frame_inputs(frame)
-        return model(u, tn, key, wkey)
+        return model(u, tn, key, wkey, table)
 
 
 @torch.no_grad()

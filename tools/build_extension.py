@@ -4,8 +4,9 @@
     python tools/build_extension.py --output-dir DIR --no-wheels      # development zip
 
 Blender's Python has numpy but not numba, which the CPU evaluator (core/kernels_cpu.py) compiles
-with, nor OpenEXR (core/image_io.py), so a release zip bundles the pinned numba, llvmlite and
-openexr wheels (BUNDLED) for its platform:
+with, nor OpenEXR (core/image_io.py), nor constriction (the entropy coder of asset format 2,
+core/section_coding.py), so a release zip bundles the pinned numba, llvmlite, openexr and
+constriction wheels (BUNDLED) for its platform:
 one zip per platform (`--split-platforms`), each carrying only its own wheels. The wheels are
 downloaded once with `pip download` into the ignored cache `.whl/` at the repo root. The committed
 blender_manifest.toml names no wheels (their file names carry platform tags that only pip knows),
@@ -37,7 +38,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 WHEEL_CACHE = ROOT / ".whl"
 PYTHON_VERSION = "3.11"  # Blender 4.2 LTS to 5.0
-BUNDLED = ("numba==0.68.1", "llvmlite==0.50.0", "openexr==3.5.3")
+BUNDLED = ("numba==0.68.1", "llvmlite==0.50.0", "openexr==3.5.3", "constriction==0.5.0")
 
 # Blender platform -> (pip --platform, (prefix, suffix) a wheel's platform tag must have).
 # numba 0.68 has no macOS x64 wheel, and its arm64 wheel needs macOS 12.

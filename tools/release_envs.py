@@ -25,7 +25,7 @@ HOME = ROOT / ".venv" / "release"
 BLENDERS = {"4.2": "4.2.23", "4.5": "4.5.17", "5.0": "5.0.1"}
 """Blender series the manifest promises (4.2 LTS and later) -> the PyPI bpy release tested."""
 
-DEV_REQUIREMENTS = ("numpy", "numba", "llvmlite", "scipy", "torch", "openexr", "scikit-image", "pytest")
+DEV_REQUIREMENTS = ("numpy", "numba", "llvmlite", "constriction", "scipy", "torch", "openexr", "scikit-image", "pytest")
 """What tests/blender needs besides bpy, at the versions requirements.txt pins."""
 
 
