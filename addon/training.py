@@ -123,8 +123,8 @@ def format_progress(event: dict) -> str:
     return " · ".join(parts)
 
 
-PHASES = {"scan": "reading the frames", "load": "loading", "train": "training", "evaluate": "measuring quality",
-          "save": "saving"}
+PHASES = {"scan": "reading the frames", "load": "loading", "search": "choosing the latent grid's bits per value",
+          "train": "training", "evaluate": "measuring quality", "save": "saving"}
 
 
 def format_phase(event: dict) -> str:

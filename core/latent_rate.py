@@ -63,8 +63,10 @@ class LatentRate:
     """The rate term's state for one latent table (K, texels, F) during training: λ, the
     channels' scales, this step's forward table and rate gradient."""
 
-    def __init__(self, settings: RateSettings, latent: torch.nn.Parameter, seed: int):
-        self.s, self.latent = settings, latent
+    def __init__(self, settings: RateSettings, latent: torch.nn.Parameter, seed: int, graph: bool = False):
+        """graph: the step is autograd's (the forward table must carry the gradient to the
+        values); else the fused CPU step, which reads the table and writes the values' gradient."""
+        self.s, self.latent, self.graph = settings, latent, graph
         self.values = latent.numel()
         self.integral = self.log_lambda = math.log(INITIAL_LAMBDA)
         self.seed = np.uint64(seed * 1_000_003 + 17)
@@ -105,7 +107,7 @@ class LatentRate:
 
             tab = self._rows(self.latent)
             kernels_rate.forward_table(tab, self._rows(self.fwd), step, self._draw(), hard, 0, tab.shape[0])
-            return self.fwd
+            return self.latent + (self.fwd - self.latent.detach()) if self.graph else self.fwd
         y = self.latent.detach()
         self.noisy = y + (torch.rand_like(y) - 0.5) * float(step)
         shown = torch.round(y / float(step)) * float(step) if hard else self.noisy

@@ -1,8 +1,9 @@
 """Training progress for a terminal (a one-line bar on stderr) or a program (JSON lines on stdout).
 
 The JSON-lines form is the protocol the Blender add-on reads from its training subprocess:
-{"event": "phase", "phase": "scan" | "load" | "train" | "evaluate" | "save", "detail": ...} as each
-step begins, {"event": "progress", ...} per epoch, then one {"event": "done", ...}.
+{"event": "phase", "phase": "scan" | "load" | "search" | "train" | "evaluate" | "save", "detail": ...}
+as each step begins, {"event": "progress", ...} per epoch (the rate–distortion search's proxies
+too: `fraction` covers the whole run), then one {"event": "done", ...}.
 """
 from __future__ import annotations
 

@@ -238,7 +238,8 @@ def _fit(working: WorkingSet, value_range, cfg: NetworkConfig, s: TrainSettings,
     # CPU than the default per-tensor loop; split over two threads it measured no faster (the
     # pass is bound by memory bandwidth).
     opt = torch.optim.Adam(params, lr=s.lr, fused=True)
-    rate = LatentRate(s.rate, model.latent, s.seed) if s.rate is not None and cfg.latent_features else None
+    rate = (LatentRate(s.rate, model.latent, s.seed, graph=fused is None)
+            if s.rate is not None and cfg.latent_features else None)
 
     def next_batch():
         """A batch's positions (and frames); planned for the fused step. Drawn in the order the

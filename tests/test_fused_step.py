@@ -147,3 +147,23 @@ def test_training_with_the_fused_step_matches_autograd(shared_data, monkeypatch)
     assert abs(fused.psnr_estimate_db - autograd.psnr_estimate_db) < 0.2, (fused.psnr_estimate_db,
                                                                           autograd.psnr_estimate_db)
 
+
+
+def test_rate_training_is_the_same_with_either_step(shared_data, monkeypatch):
+    """With the rate term the fused step reads the noisy (then rounded) table and autograd
+    carries the gradient through it straight to the values: the same training either way."""
+    from neuvol.core.latent_rate import RateSettings
+    from neuvol.core.volume_io import read_volume
+
+    vol = read_volume(shared_data / "volumes" / "neghip_66x66x66_uint8.raw")
+    data = vol.data.astype(np.float32) / 255.0
+    settings = TrainSettings(epochs=20, samples_per_epoch=1 << 18, seed=3,
+                             rate=RateSettings(step=0.0625, bits_per_value=2.0))
+    cfg = NetworkConfig(latent_res=(14, 14, 14))
+    fused = train(data, cfg, settings)
+    monkeypatch.setattr(trainer, "_fused_step", lambda *args: None)
+    autograd = train(data, cfg, settings)
+    assert fused.psnr_estimate_db > 28.0
+    assert abs(fused.psnr_estimate_db - autograd.psnr_estimate_db) < 0.3, (fused.psnr_estimate_db,
+                                                                          autograd.psnr_estimate_db)
+    assert fused.rate["bits_per_value"] == pytest.approx(autograd.rate["bits_per_value"], rel=0.05)

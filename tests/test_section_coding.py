@@ -172,3 +172,11 @@ def test_v1_files_never_have_coded_sections():
     struct.pack_into("<I", v1, 8, 1)
     with pytest.raises(NeuvolError, match="does not match shape"):
         load_asset_bytes(bytes(v1))
+
+
+@pytest.mark.parametrize("n", [4000, 6000])
+def test_a_stream_read_as_another_shape_is_refused(n):
+    """A header whose shape is not the one coded reads past (or short of) the stream's end."""
+    rows = laplace_rows(4, 5000)
+    with pytest.raises(NeuvolError, match="data after its last symbol|not a valid rANS stream"):
+        sc.decode(sc.encode(rows), 4, n)
