@@ -533,8 +533,8 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--activation", choices=ACTIVATIONS, default="snakealt")
     n.add_argument("--latent-bits", type=_latent_bits, default="auto", metavar="auto|plain|BITS",
                    help="mean coded bits per latent value to train the grid for (quantisation-aware, with a rate "
-                        "term); auto: chosen by a short search under --ratio/--max-bytes (else 2); plain: 8-bit "
-                        "min/max grids without a rate term")
+                        "term); auto: chosen by a short search under --ratio/--max-bytes (else 2), plain for "
+                        "sequences; plain: 8-bit min/max grids without a rate term")
     c.add_argument("--progress", choices=("bar", "jsonl", "none"), default="bar",
                    help="bar on a terminal's stderr, or JSON lines on stdout for programs (which may "
                         "send 'stop' on stdin to stop early and keep the best model)")

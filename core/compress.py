@@ -31,7 +31,7 @@ from .errors import NeuvolError
 from .memory import STEP_ALLOWANCE, default_limit, mib, network_training_bytes, peak_resident_bytes, resident_bytes
 from .metrics import psnr_from_mse
 from .quality import Quality, sequence_quality, volume_quality
-from .rd_search import DEFAULT_BITS, SEARCH_SHARE
+from .rd_search import SEARCH_SHARE
 from .volume import Volume
 
 
@@ -61,7 +61,8 @@ class CompressSettings:
     memory_limit: int | None = None  # bytes; None: half the physical RAM (core/memory.py)
     full_evaluation: bool = False  # sequences: every voxel of every frame instead of a subsample
     # Latent grid coding: "auto" (with a size target, the rate–distortion search of
-    # core/rd_search.py picks the coded bits per latent value; else its default), a number of
+    # core/rd_search.py picks the coded bits per latent value; else its default; a sequence's
+    # grids are plain), a number of
     # mean coded bits per value to train for (quantisation-aware, core/latent_rate.py), or
     # "plain": min/max 8-bit grids trained without a rate term (asset format 1's way).
     latent_bits: float | str = "auto"
@@ -449,9 +450,10 @@ def compress_sequence(seq, settings: CompressSettings, progress: Callable | None
     mine = trained if group is None else group.share(trained)
     times = FrameTimes(tuple(float(frames[i]) for i in mine), tuple(keys))
     data = TrainingFrames(len(mine), seq.dims, lambda j: seq.frame_data(mine[j]), (lo, hi), seq.dtype)
-    # The search would load the working set once per proxy: a sequence trains at the default rate.
+    # auto is plain 8-bit grids for a sequence: on the smoke plume (60 frames, 1:200, 120 s) the
+    # rate term at 2 bits measured 36.3 dB pooled against plain's 37.3 (docs/training.md).
     bits = _latent_bits(settings)
-    bits = DEFAULT_BITS if bits == "auto" else bits
+    bits = None if bits == "auto" else bits
     try:
         cfg, rate = sized(bits)
     except NeuvolError:

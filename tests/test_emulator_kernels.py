@@ -67,9 +67,7 @@ def plume(shared_data):
     require_module("torch")
     seq = read_sequence(shared_data / "sequences" / "smoke_plume" / "vdb" / "smoke_####_64x96x64.vdb",
                         frames=[20, 21, 22])
-    # Six epochs: too few for a rate-trained grid to show the plume (the renderers are the subject).
-    return compress_sequence(seq, CompressSettings(ratio=20, epochs=6, threads=2, keyframe_every=2, seed=1,
-                                                   latent_bits="plain")).asset
+    return compress_sequence(seq, CompressSettings(ratio=20, epochs=6, threads=2, keyframe_every=2, seed=1)).asset
 
 
 def points(n=600, seed=0):

@@ -116,9 +116,8 @@ def test_streamed_frames_are_the_frames_read_whole(shared_data):
 @pytest.fixture(scope="module")
 def plume_asset(tmp_path_factory, shared_data):
     out = tmp_path_factory.mktemp("scale") / "plume.nvol"
-    # Three epochs: too few for a rate-trained grid to fit the frames apart (evaluation is the subject).
     assert main(["compress", str(shared_data / SMOKE), "--frames", "24-35", "-o", str(out), "--ratio", "30",
-                 "--epochs", "3", "--keyframe-every", "4", "--latent-bits", "plain", "--progress", "none", "--json"]) == 0
+                 "--epochs", "3", "--keyframe-every", "4", "--progress", "none", "--json"]) == 0
     return out
 
 

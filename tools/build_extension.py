@@ -40,12 +40,14 @@ WHEEL_CACHE = ROOT / ".whl"
 PYTHON_VERSION = "3.11"  # Blender 4.2 LTS to 5.0
 BUNDLED = ("numba==0.68.1", "llvmlite==0.50.0", "openexr==3.5.3", "constriction==0.5.0")
 
-# Blender platform -> (pip --platform, (prefix, suffix) a wheel's platform tag must have).
-# numba 0.68 has no macOS x64 wheel, and its arm64 wheel needs macOS 12.
+# Blender platform -> (pip --platform tags, (prefix, suffix) a wheel's platform tag must have).
+# numba 0.68 has no macOS x64 wheel, and its arm64 wheel needs macOS 12. pip takes an explicit
+# manylinux tag literally (macOS tags it widens to older releases itself), so every glibc
+# baseline a bundled wheel is built for is named: constriction's is manylinux_2_17.
 PLATFORMS = {
-    "linux-x64": ("manylinux_2_28_x86_64", ("manylinux", "_x86_64")),
-    "windows-x64": ("win_amd64", ("win_amd64", "")),
-    "macos-arm64": ("macosx_12_0_arm64", ("macosx_", "_arm64")),
+    "linux-x64": (("manylinux_2_28_x86_64", "manylinux_2_17_x86_64"), ("manylinux", "_x86_64")),
+    "windows-x64": (("win_amd64",), ("win_amd64", "")),
+    "macos-arm64": (("macosx_12_0_arm64",), ("macosx_", "_arm64")),
 }
 
 
@@ -88,7 +90,8 @@ def fetch_wheels(platform: str, cache: Path = WHEEL_CACHE) -> list[Path]:
         if not cached():
             subprocess.run([sys.executable, "-m", "pip", "download", "--disable-pip-version-check", "--quiet",
                             "--only-binary=:all:", "--no-deps", "--implementation", "cp",
-                            "--python-version", PYTHON_VERSION, "--platform", PLATFORMS[platform][0],
+                            "--python-version", PYTHON_VERSION,
+                            *(a for tag in PLATFORMS[platform][0] for a in ("--platform", tag)),
                             "--dest", str(cache), requirement], check=True)
         wheels = cached()
         if not wheels:
