@@ -57,7 +57,11 @@ def trained(shared_data, channels=32, layers=3, activation="snakealt"):
         # A fixed number of epochs, not a time limit: the same asset however busy the machine is.
         # Deep networks start slower: at 8 epochs the 6-layer one still renders almost empty.
         epochs = 8 if layers <= 4 else 16
-        result = compress(volume, CompressSettings(max_bytes=budget, network=net, epochs=epochs, threads=2, seed=1))
+        # The deep one trains plain 8-bit grids: in 16 epochs its rate-trained grid still renders
+        # empty (the others are rate-trained, as compress makes them by default).
+        bits = "auto" if layers <= 4 else "plain"
+        result = compress(volume, CompressSettings(max_bytes=budget, network=net, epochs=epochs, threads=2, seed=1,
+                                                   latent_bits=bits))
         _ASSETS[key] = result.asset
     return _ASSETS[key]
 
