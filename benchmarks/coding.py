@@ -16,7 +16,6 @@ import time
 import zlib
 from pathlib import Path
 
-import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from compression import DEFAULT_DATA, find_volume, load_volume  # noqa: E402
@@ -29,15 +28,6 @@ def best_of(f, *args, n=5):
         out = f(*args)
         best = min(best, time.perf_counter() - t)
     return out, best * 1e3
-
-
-def order0_bytes(rows: np.ndarray) -> float:
-    total = 0.0
-    for r in rows:
-        p = np.bincount(r) / r.size
-        p = p[p > 0]
-        total -= float((p * np.log2(p)).sum()) * r.size / 8
-    return total
 
 
 def coders():
@@ -58,6 +48,7 @@ def coders():
 
 
 def main() -> None:
+    from neuvol.core import section_coding
     from neuvol.core.compress import CompressSettings, compress
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -74,7 +65,7 @@ def main() -> None:
         r = compress(vol, CompressSettings(ratio=args.ratio, time_limit=args.time_limit, seed=0, latent_bits=bits))
         q = r.asset.grids[0].q
         rows = q.reshape(q.shape[0], -1)
-        bound = order0_bytes(rows)
+        bound = section_coding.entropy_bits(section_coding.row_counts(rows)) / 8
         name = f"{label} {'x'.join(map(str, r.asset.config.latent_res))}x{q.shape[0]} ({r.psnr_db:.2f} dB)"
         print(f"| {name} | raw | {rows.size} | {rows.size / bound:.3f} | | |")
         for cname, enc, dec in coders():

@@ -256,15 +256,13 @@ def _sequence_lines(s: dict) -> list[str]:
 
 
 def _latent_bits(text: str) -> float | str:
+    """auto, plain or a number; core.compress checks the number's range."""
     if text in ("auto", "plain"):
         return text
     try:
-        bits = float(text)
+        return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected auto, plain or a number of bits, got {text!r}") from None
-    if not 0.05 <= bits <= 8:
-        raise argparse.ArgumentTypeError(f"bits per latent value must lie in [0.05, 8], got {bits:g}")
-    return bits
 
 
 def _latent_line(asset) -> list[str]:

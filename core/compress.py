@@ -131,6 +131,12 @@ def _source_info(volume: Volume) -> dict:
     return info
 
 
+def _planes(model, cfg: NetworkConfig) -> list[np.ndarray]:
+    """The trained latent table as one float (F, Rz, Ry, Rx) grid per keyframe."""
+    rx, ry, rz = cfg.latent_res
+    return [k.T.reshape(cfg.latent_features, rz, ry, rx) for k in model.latent.detach().cpu().numpy()]
+
+
 def build_asset(model, cfg: NetworkConfig, volume: Volume, value_range, header: dict,
                 keyframes: list[float] | None = None, step: float | None = None) -> Asset:
     """Quantise a trained torch model into an Asset (fp16 weights, one uint8 grid per keyframe,
@@ -139,9 +145,7 @@ def build_asset(model, cfg: NetworkConfig, volume: Volume, value_range, header: 
     Volume or a VolumeSequence."""
     weights = [l.weight.detach().cpu().numpy().astype(np.float16) for l in model.layers]
     biases = [l.bias.detach().cpu().numpy().astype(np.float16) for l in model.layers]
-    rx, ry, rz = cfg.latent_res
-    lat = model.latent.detach().cpu().numpy()  # (K, texels, F)
-    planes = [k.T.reshape(cfg.latent_features, rz, ry, rx) for k in lat]
+    planes = _planes(model, cfg)
     grids = [LatentGrid.quantise(p) if step is None else LatentGrid.on_steps(p, step) for p in planes]
     asset = Asset(cfg, weights, biases, grids, keyframes or [0.0], value_range, volume.dims,
                   np.asarray(volume.index_to_world, dtype=np.float64), None, header)
@@ -252,9 +256,7 @@ def _fit_grids(asset: Asset, model, step: float, max_bytes: int) -> dict:
     """Grids rounded to `step`, coarsened in 1 % steps until the asset's bytes fit max_bytes:
     training steers the coded size to the budget, but only on average, so the last few percent
     are settled here. Returns how the grids were stored, for the header."""
-    cfg = asset.config
-    rx, ry, rz = cfg.latent_res
-    planes = [k.T.reshape(cfg.latent_features, rz, ry, rx) for k in model.latent.detach().cpu().numpy()]
+    planes = _planes(model, asset.config)
     scale = 1.0
     while True:
         asset.grids = [LatentGrid.on_steps(p, step * scale) for p in planes]

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .section_coding import entropy_bits
+
 # Every this many steps the exact entropy is measured and λ and the channel scales updated.
 CONTROL_EVERY = 8
 # log λ = integral + PROPORTIONAL · e, the integral moving by INTEGRAL · e per update, with e the
@@ -48,15 +50,6 @@ class RateSettings:
 
 
 LEVEL_WINDOW = 1024  # levels counted per channel: ±512 steps, far beyond what training reaches
-
-
-def entropy_bits(counts: np.ndarray) -> float:
-    """Order-0 entropy in bits of the levels counted in (K, F, levels) `counts`: what the
-    per-channel coder stores for K keyframe grids of F channels, less its frequency tables."""
-    n = counts.sum(axis=2, keepdims=True)
-    p = counts / np.maximum(n, 1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return float(-np.nansum(counts * np.log2(p)))
 
 
 class LatentRate:

@@ -35,6 +35,20 @@ MAX_CHANNELS = 255
 FREQ_TOTAL = 1 << 16  # the frequencies' scale: u16 per symbol, every used symbol at least 1
 
 
+def entropy_bits(counts: np.ndarray) -> float:
+    """Order-0 entropy in bits of the symbols counted in `counts` (..., symbols), each row its
+    own distribution: what `encode` stores for those rows, less its frequency tables."""
+    counts = np.asarray(counts, dtype=np.float64)
+    p = counts / np.maximum(counts.sum(axis=-1, keepdims=True), 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return float(-np.nansum(counts * np.log2(p)))
+
+
+def row_counts(rows: np.ndarray) -> np.ndarray:
+    """(C, 256) symbol counts of (C, N) uint8 rows, for entropy_bits."""
+    return np.stack([np.bincount(r, minlength=256) for r in np.asarray(rows, dtype=np.uint8)])
+
+
 def _frequencies(counts: np.ndarray) -> np.ndarray:
     """Counts scaled to integers summing to at most FREQ_TOTAL − 1, each used symbol ≥ 1."""
     total = counts.sum()

@@ -9,7 +9,8 @@ import torch
 from neuvol.core import kernels_rate
 from neuvol.core.asset import load_asset_bytes
 from neuvol.core.compress import CompressSettings, compress
-from neuvol.core.latent_rate import LEVEL_WINDOW, LatentRate, RateSettings, entropy_bits
+from neuvol.core.latent_rate import LEVEL_WINDOW, LatentRate, RateSettings
+from neuvol.core.section_coding import entropy_bits
 
 from neuvol.core.volume import Volume
 from neuvol.core.volume_io import read_volume

@@ -14,15 +14,6 @@ from neuvol.core.config import NetworkConfig
 from neuvol.core.errors import NeuvolError
 
 
-def order0_bytes(rows: np.ndarray) -> float:
-    total = 0.0
-    for r in rows:
-        p = np.bincount(r) / r.size
-        p = p[p > 0]
-        total -= float((p * np.log2(p)).sum()) * r.size / 8
-    return total
-
-
 def laplace_rows(channels=16, n=20000, scale=1.5, seed=0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     return np.clip(np.rint(rng.laplace(100, scale, (channels, n))), 0, 255).astype(np.uint8)
@@ -50,7 +41,7 @@ def test_coded_size_is_close_to_the_order0_entropy():
     """What rANS is chosen for (benchmarks/coding.py): within 1 % plus the tables of the bound."""
     rows = laplace_rows(16, 40000, 1.2)
     blob = sc.encode(rows)
-    bound = order0_bytes(rows)
+    bound = sc.entropy_bits(sc.row_counts(rows)) / 8
     assert bound < len(blob) <= 1.01 * bound + 16 * 40
 
 
