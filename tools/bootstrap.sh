@@ -14,7 +14,7 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
     echo "neuvol: installing pinned requirements into $venv (first run takes a few minutes)" >&2
-    "$venv/bin/python" -m pip install -q --disable-pip-version-check -r "$root/requirements.txt"
+    "$venv/bin/python" -m pip install -q --disable-pip-version-check --no-cache-dir -r "$root/requirements.txt"
     "$venv/bin/python" -m pip install -q --disable-pip-version-check --no-deps -e "$root"
     echo "$want" > "$stamp"
 fi
