@@ -123,7 +123,7 @@ def format_progress(event: dict) -> str:
     return " · ".join(parts)
 
 
-PHASES = {"scan": "reading the frames", "load": "loading", "search": "choosing the latent grid's bits per value",
+PHASES = {"scan": "reading the frames", "load": "loading", "search": "choosing the latent grid's bits per value and features",
           "train": "training", "evaluate": "measuring quality", "save": "saving"}
 
 

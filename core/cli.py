@@ -267,15 +267,21 @@ def _latent_bits(text: str) -> float | str:
 
 def _latent_line(asset) -> list[str]:
     c = asset.header.get("latent_coding")
-    if not isinstance(c, dict):
-        return ["  latent    8-bit min/max per channel"]
-    line = (f"  latent    rate-trained, {c.get('bits_per_value')} coded bits per value (target "
-            f"{c.get('target_bits_per_value')}), step {c.get('step')}")
-    search = c.get("search")
+    if not isinstance(c, dict) or c.get("method") != "rate":
+        line = "  latent    8-bit min/max per channel"
+    else:
+        line = (f"  latent    rate-trained, {c.get('bits_per_value')} coded bits per value (target "
+                f"{c.get('target_bits_per_value')}), step {c.get('step')}")
+    search = c.get("search") if isinstance(c, dict) else None
     if isinstance(search, dict) and search.get("proxies"):
-        tried = ", ".join(f"{p.get('bits')} b {p.get('psnr_db')} dB" for p in search["proxies"] if isinstance(p, dict))
+        tried = ", ".join(f"{_proxy_name(p)} {p.get('psnr_db')} dB" for p in search["proxies"] if isinstance(p, dict))
         line += f"; chosen by search of {tried}"
     return [line]
+
+
+def _proxy_name(proxy: dict) -> str:
+    bits = "plain" if proxy.get("bits") is None else f"{proxy.get('bits')} b"
+    return f"{bits}/{proxy['features']}F" if "features" in proxy else bits
 
 
 def cmd_info(args) -> int:

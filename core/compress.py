@@ -191,9 +191,10 @@ def _rate(bits: float | None, step: float, cfg: NetworkConfig, allowance: int | 
 
 def _sizer(settings: CompressSettings, dims, limit: int | None, brick: int, keyframes: int = 1,
            source: str = "") -> Callable:
-    """bits (None: plain) -> (network config, RateSettings) that fit the size target."""
-    def sized(bits: float | None):
-        cfg = settings.network
+    """(bits (None: plain), latent features (None: the configured)) -> (network config,
+    RateSettings) that fit the size target."""
+    def sized(bits: float | None, features: int | None = None):
+        cfg = settings.network if features is None else replace(settings.network, latent_features=features)
         if limit is None:
             return cfg, _rate(bits, settings.latent_step, cfg, None, keyframes)
         cfg = fit_latent_res(cfg, dims, limit, brick, keyframes=keyframes, source=source, bits_per_value=bits)
@@ -226,13 +227,14 @@ def _choose_bits(settings: CompressSettings, sized: Callable, limit: int | None,
         return Outcome(bits)
     if limit is None:
         return Outcome(DEFAULT_BITS)
-    return search(_train_settings(settings), sized, fit, on_phase, should_stop)
+    return search(_train_settings(settings), settings.network.latent_features, sized, fit, on_phase, should_stop)
 
 
 def _search_record(outcome) -> dict | None:
     if not outcome.proxies:
         return None
-    return {"chosen_bits_per_value": outcome.bits, "proxies": [vars(p) for p in outcome.proxies]}
+    return {"chosen_bits_per_value": outcome.bits, "chosen_features": outcome.features,
+            "proxies": [vars(p) for p in outcome.proxies]}
 
 
 # Header bytes the quality record and the brick section's entry add after the grids are fitted.
@@ -362,7 +364,7 @@ def compress(volume: Volume, settings: CompressSettings,
     if stopped_in_search:  # keep the best proxy: a whole asset at the budget
         cfg, rate, result = outcome.best
     else:
-        cfg, rate = sized(outcome.bits)
+        cfg, rate = sized(outcome.bits, outcome.features)
     step = rate.step if rate is not None else None
     resident, memory = _resident_frames(frames, settings, volume.source or "volume", cfg)
     if not stopped_in_search:
@@ -383,6 +385,8 @@ def compress(volume: Volume, settings: CompressSettings,
     if rate is not None:
         room = None if limit is None else limit - brick_grid_bytes(volume.dims, brick) - SEAL_RESERVE
         asset.header["latent_coding"] = _coding_record(asset, result, rate, room, search)
+    elif search is not None:  # the search chose plain 8-bit grids
+        asset.header["latent_coding"] = {"method": "plain", "search": search}
     _phase(on_phase, "evaluate", "every voxel (the empty-space bricks need the decoded field)")
     q, asset.bricks = volume_quality(asset, volume.data, value_range, brick, NETWORK_BRICK_MARGIN)
     span = hi - lo

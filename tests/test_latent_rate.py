@@ -132,13 +132,18 @@ def test_search_picks_one_of_its_proxies_and_records_them(engine_crop, tmp_path,
     r = compress(engine_crop, CompressSettings(ratio=12, epochs=100, seed=0))
     search = r.asset.header["latent_coding"]["search"]
     proxies = search["proxies"]
-    assert [p["bits"] for p in proxies] == list(SEARCH_BITS)
+    first = proxies[:len(SEARCH_BITS)]
+    winner = max(first, key=lambda p: p["psnr_db"])["bits"]
+    # every rate (plain among them) at 16 features, then 32 features at the first round's winner
+    assert [(p["bits"], p["features"]) for p in proxies] == [(b, 16) for b in SEARCH_BITS] + [(winner, 32)]
     best = max(proxies, key=lambda p: p["psnr_db"])
-    assert search["chosen_bits_per_value"] == best["bits"]
+    assert (search["chosen_bits_per_value"], search["chosen_features"]) == (best["bits"], best["features"])
+    assert r.asset.config.latent_features == best["features"]
+    assert r.asset.header["latent_coding"]["method"] == ("plain" if best["bits"] is None else "rate")
     assert len(r.asset_bytes) <= engine_crop.nbytes // 12
     path = tmp_path / "a.nvol"
     save_asset(r.asset, path)
     assert main(["info", str(path)]) == 0
-    assert "chosen by search of 1.0 b" in capsys.readouterr().out
+    assert "chosen by search of plain/16F " in capsys.readouterr().out
     assert main(["info", str(path), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["latent_coding"]["search"] == search
