@@ -61,9 +61,10 @@ def run_fvsrn(volume, ratio: float, time_limit: float, latent_bits: str = "auto"
     asset = load_asset_bytes(result.asset_bytes)
     load_ms = (time.perf_counter() - load_start) * 1e3
     recon = decode(asset)
-    coding = asset.header.get("latent_coding")
-    grid = "x".join(map(str, asset.config.latent_res))
-    how = f"grid {grid}, {coding['bits_per_value']:.2f} bits/value" if coding else f"grid {grid}, 8-bit"
+    coding = asset.header.get("latent_coding") or {}
+    grid = f"{'x'.join(map(str, asset.config.latent_res))}x{asset.config.latent_features}F"
+    rated = coding.get("method") == "rate"
+    how = f"grid {grid}, {coding['bits_per_value']:.2f} bits/value" if rated else f"grid {grid}, 8-bit"
     return {
         "nbytes": len(result.asset_bytes),
         "psnr_db": psnr(volume.data, recon),
@@ -72,6 +73,7 @@ def run_fvsrn(volume, ratio: float, time_limit: float, latent_bits: str = "auto"
         "detail": f"{how}, {result.epochs} epochs, {result.train_seconds:.0f} s training, load {load_ms:.0f} ms",
         "codec_psnr_db": result.psnr_db,
         "codec_ratio": result.ratio,
+        "search": coding.get("search"),
     }
 
 

@@ -127,16 +127,19 @@ def test_the_budget_is_never_exceeded(engine_crop, budget, monkeypatch):
 def test_search_picks_one_of_its_proxies_and_records_them(engine_crop, tmp_path, capsys):
     from neuvol.core.asset import save_asset
     from neuvol.core.cli import main
-    from neuvol.core.rd_search import SEARCH_BITS
+    from neuvol.core.rd_search import PLAIN_MARGIN_DB, SEARCH_BITS
+
+    def score(p):
+        return p["psnr_db"] - (0 if p["bits"] is None else PLAIN_MARGIN_DB)
 
     r = compress(engine_crop, CompressSettings(ratio=12, epochs=100, seed=0))
     search = r.asset.header["latent_coding"]["search"]
     proxies = search["proxies"]
     first = proxies[:len(SEARCH_BITS)]
-    winner = max(first, key=lambda p: p["psnr_db"])["bits"]
+    winner = max(first, key=score)["bits"]
     # every rate (plain among them) at 16 features, then 32 features at the first round's winner
     assert [(p["bits"], p["features"]) for p in proxies] == [(b, 16) for b in SEARCH_BITS] + [(winner, 32)]
-    best = max(proxies, key=lambda p: p["psnr_db"])
+    best = max(proxies, key=score)
     assert (search["chosen_bits_per_value"], search["chosen_features"]) == (best["bits"], best["features"])
     assert r.asset.config.latent_features == best["features"]
     assert r.asset.header["latent_coding"]["method"] == ("plain" if best["bits"] is None else "rate")

@@ -10,7 +10,7 @@ import pytest
 from neuvol.core import rd_search
 from neuvol.core.config import NetworkConfig
 from neuvol.core.errors import NeuvolError
-from neuvol.core.rd_search import DEFAULT_BITS, FEATURE_CHOICES, SEARCH_BITS, SEARCH_SHARE, search
+from neuvol.core.rd_search import DEFAULT_BITS, FEATURE_CHOICES, PLAIN_MARGIN_DB, SEARCH_BITS, SEARCH_SHARE, search
 from neuvol.core.trainer import TrainSettings
 
 
@@ -77,6 +77,12 @@ def test_plain_wins_when_the_rate_term_does_not_pay():
     out = search(TS, 16, s.sized, s.fit)
     assert out.bits is None and out.best[1] == ("rate", None, 16)
     assert s.fitted[-1] == (None, 32)
+
+
+@pytest.mark.parametrize("lead, chosen", [(PLAIN_MARGIN_DB - 0.1, None), (PLAIN_MARGIN_DB + 0.1, 2.0)])
+def test_a_rate_must_beat_plain_by_the_margin(lead, chosen):
+    s = Script(scores({None: 35.0, 2.0: 35.0 + lead}))
+    assert search(TS, 16, s.sized, s.fit).bits == chosen
 
 
 def test_a_candidate_the_budget_cannot_hold_is_skipped():
