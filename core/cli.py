@@ -123,15 +123,17 @@ def cmd_compress(args) -> int:
         if on_phase is not None:
             on_phase(Phase("scan", f"{args.input}: box, value range and size of every frame, one at a time"))
         volume = _scan_sequence(args.input, args, group)
-    network = NetworkConfig(channels=args.channels, hidden_layers=args.layers,
-                            latent_features=args.latent_features, activation=args.activation,
+    features = NetworkConfig().latent_features if args.latent_features is None else args.latent_features
+    network = NetworkConfig(channels=args.channels, hidden_layers=args.layers, latent_features=features,
+                            activation=args.activation,
                             time_encoding=(args.time_encoding or "direct") if sequence else "none")
     settings = CompressSettings(ratio=args.ratio, max_bytes=args.max_bytes, network=network,
                                 epochs=args.epochs, time_limit=args.time_limit, lr=args.lr, loss=args.loss,
                                 sampling=args.sampling, seed=args.seed, device=args.device,
                                 threads=args.threads, keyframe_every=args.keyframe_every or 10,
                                 train_every=args.train_every or 1, memory_limit=memory_limit,
-                                full_evaluation=args.full_evaluation, latent_bits=args.latent_bits)
+                                full_evaluation=args.full_evaluation, latent_bits=args.latent_bits,
+                                search_features=args.latent_features is None)
     snapshot = None
     if args.snapshot_every > 0 and (group is None or group.leader):
         from .snapshots import SnapshotWriter, snapshot_path
@@ -533,12 +535,15 @@ def build_parser() -> argparse.ArgumentParser:
     n = c.add_argument_group("network (defaults: the paper's recommended 3x32 + output, F=16)")
     n.add_argument("--channels", type=int, default=32)
     n.add_argument("--layers", type=int, default=3, help="hidden layers")
-    n.add_argument("--latent-features", type=int, default=16)
+    n.add_argument("--latent-features", type=int, default=None,
+                   help="channels of the latent grid, a multiple of 16 (default 16; under --latent-bits auto the "
+                        "search may choose 32 instead unless this is given)")
     n.add_argument("--activation", choices=ACTIVATIONS, default="snakealt")
     n.add_argument("--latent-bits", type=_latent_bits, default="auto", metavar="auto|plain|BITS",
                    help="mean coded bits per latent value to train the grid for (quantisation-aware, with a rate "
-                        "term); auto: chosen by a short search under --ratio/--max-bytes (else 2), plain for "
-                        "sequences; plain: 8-bit min/max grids without a rate term")
+                        "term); auto: bits (or plain) and latent features chosen by a short search under "
+                        "--ratio/--max-bytes (else 2 bits), plain for sequences; plain: 8-bit min/max grids "
+                        "without a rate term")
     c.add_argument("--progress", choices=("bar", "jsonl", "none"), default="bar",
                    help="bar on a terminal's stderr, or JSON lines on stdout for programs (which may "
                         "send 'stop' on stdin to stop early and keep the best model)")

@@ -67,6 +67,9 @@ class CompressSettings:
     # "plain": min/max 8-bit grids trained without a rate term (asset format 1's way).
     latent_bits: float | str = "auto"
     latent_step: float = 0.0625
+    # Under "auto" the search may also change the network's latent features (16 or 32); False
+    # keeps the configured count (the CLI's --latent-features given explicitly).
+    search_features: bool = True
 
 
 @dataclass
@@ -225,9 +228,12 @@ def _choose_bits(settings: CompressSettings, sized: Callable, limit: int | None,
     bits = _latent_bits(settings)
     if bits != "auto":
         return Outcome(bits)
+    if not settings.network.latent_features:
+        return Outcome(None)  # no grid: nothing to code or to search
     if limit is None:
         return Outcome(DEFAULT_BITS)
-    return search(_train_settings(settings), settings.network.latent_features, sized, fit, on_phase, should_stop)
+    return search(_train_settings(settings), settings.network.latent_features, sized, fit, on_phase, should_stop,
+                  vary_features=settings.search_features)
 
 
 def _search_record(outcome) -> dict | None:

@@ -61,9 +61,9 @@ class Outcome:
         return sum(p.seconds for p in self.proxies)
 
 
-def candidates(features: int) -> int:
+def candidates(features: int, vary_features: bool = True) -> int:
     """How many proxies a search for a network of `features` latent features runs at most."""
-    return len(SEARCH_BITS) + sum(1 for f in FEATURE_CHOICES if f != features)
+    return len(SEARCH_BITS) + (sum(1 for f in FEATURE_CHOICES if f != features) if vary_features else 0)
 
 
 def proxy_settings(ts, count: int):
@@ -76,8 +76,9 @@ def proxy_settings(ts, count: int):
 
 
 def search(ts, features: int, sized: Callable, fit: Callable, on_phase: Callable | None = None,
-           should_stop: Callable[[], bool] | None = None) -> Outcome:
-    """The best candidate. `features`: the configured network's latent features.
+           should_stop: Callable[[], bool] | None = None, vary_features: bool = True) -> Outcome:
+    """The best candidate. `features`: the configured network's latent features (kept unless
+    `vary_features`).
     `sized(bits, features)` gives the network config and RateSettings (None for plain) for that
     rate and feature count (raising NeuvolError if the budget cannot hold it); `fit(cfg,
     train_settings, start, span)` runs the trainer, reporting progress as the fraction
@@ -85,7 +86,7 @@ def search(ts, features: int, sized: Callable, fit: Callable, on_phase: Callable
     from .errors import NeuvolError
     from .trainer import Phase
 
-    count = candidates(features)
+    count = candidates(features, vary_features)
     proxy = proxy_settings(ts, count)
     out = Outcome(DEFAULT_BITS)
     if proxy is None:
@@ -117,7 +118,7 @@ def search(ts, features: int, sized: Callable, fit: Callable, on_phase: Callable
         if not attempt(bits, features):
             return out
     winner = out.bits
-    for feats in FEATURE_CHOICES:
+    for feats in FEATURE_CHOICES if vary_features else ():
         if feats != features and not attempt(winner, feats):
             break
     return out

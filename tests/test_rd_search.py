@@ -104,3 +104,35 @@ def test_a_run_too_short_for_proxies_trains_the_default(ts):
     s = Script(scores({}))
     out = search(ts, 16, s.sized, s.fit)
     assert s.fitted == [] and out.bits == DEFAULT_BITS and out.features is None
+
+
+def test_given_features_are_kept():
+    s = Script(scores({2.0: 33.0}, {32: 40.0}))
+    out = search(TS, 16, s.sized, s.fit, vary_features=False)
+    assert s.fitted == [(b, 16) for b in SEARCH_BITS] and out.features == 16
+
+
+def test_a_network_without_a_grid_has_nothing_to_search():
+    from neuvol.core.compress import CompressSettings, _choose_bits
+
+    def fit(*_):
+        raise AssertionError("no proxy should train")
+    settings = CompressSettings(ratio=10, network=NetworkConfig(latent_features=0))
+    assert _choose_bits(settings, Script({}).sized, 1000, fit, None, None).bits is None
+
+
+def test_the_cli_keeps_explicit_latent_features(monkeypatch, tmp_path):
+    from neuvol.core import cli, compress as compress_module
+
+    seen = {}
+
+    def fake(volume, settings, **_):
+        seen["settings"] = settings
+        raise NeuvolError("stop here")
+    monkeypatch.setattr(compress_module, "compress", fake)
+    src = tmp_path / "v_8x8x8_uint8.raw"
+    src.write_bytes(bytes(range(256)) * 2)
+    for extra, searched in (([], True), (["--latent-features", "16"], False)):
+        assert cli.main(["compress", str(src), "-o", str(tmp_path / "a.nvol"), "--ratio", "2", *extra]) != 0
+        assert seen["settings"].search_features is searched
+        assert seen["settings"].network.latent_features == 16
