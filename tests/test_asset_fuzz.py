@@ -278,8 +278,9 @@ def _run(assets, n):
 
 
 def test_mutated_assets_load_or_fail_with_one_line(assets):
-    """10,000 mutated real assets: the default suite's share (about 25 s on 2 cores)."""
-    _run(assets, 10_000)
+    """4,000 mutated real assets: the default suite's share (about 12 s on 2 cores; CI's whole
+    run is near its 20 minutes); -m slow runs 100,000."""
+    _run(assets, 4_000)
 
 
 @pytest.mark.slow
