@@ -61,9 +61,14 @@ class Outcome:
         return sum(p.seconds for p in self.proxies)
 
 
+def _other_features(features: int, vary_features: bool) -> tuple[int, ...]:
+    """The second round's feature counts."""
+    return tuple(f for f in FEATURE_CHOICES if f != features) if vary_features else ()
+
+
 def candidates(features: int, vary_features: bool = True) -> int:
     """How many proxies a search for a network of `features` latent features runs at most."""
-    return len(SEARCH_BITS) + (sum(1 for f in FEATURE_CHOICES if f != features) if vary_features else 0)
+    return len(SEARCH_BITS) + len(_other_features(features, vary_features))
 
 
 def proxy_settings(ts, count: int):
@@ -118,7 +123,7 @@ def search(ts, features: int, sized: Callable, fit: Callable, on_phase: Callable
         if not attempt(bits, features):
             return out
     winner = out.bits
-    for feats in FEATURE_CHOICES if vary_features else ():
-        if feats != features and not attempt(winner, feats):
+    for feats in _other_features(features, vary_features):
+        if not attempt(winner, feats):
             break
     return out
