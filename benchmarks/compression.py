@@ -15,15 +15,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 from baselines import BASELINES, BudgetUnreachable, psnr
+from neuvol.core.atomic import atomic_write, atomic_write_bytes
 from neuvol.core.errors import NeuvolError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -31,7 +30,7 @@ DEFAULT_DATA = REPO / ".." / "shared" / "data" / "volumes"
 DEFAULT_VOLUMES = ["engine", "bonsai", "heptane", "mni152_2009", "hydrogen", "cth_pressure"]
 FVSRN = "fv-srn"
 FVSRN_PLAIN = "fv-srn plain"  # 8-bit min/max grids without a rate term: asset format 1's method
-FVSRN_METHODS = {FVSRN: "auto", FVSRN_PLAIN: "plain"}
+FVSRN_METHODS = {FVSRN: {}, FVSRN_PLAIN: {"latent_bits": "plain"}}
 
 
 def find_volume(data_dir: Path, name: str) -> Path:
@@ -49,13 +48,14 @@ def load_volume(path: Path):
     return read_volume(str(path))
 
 
-def run_fvsrn(volume, ratio: float, time_limit: float, latent_bits: str = "auto") -> dict:
+def run_fvsrn(volume, ratio: float, time_limit: float, options: dict) -> dict:
+    """`options`: CompressSettings fields other than the defaults (FVSRN_METHODS)."""
     from neuvol.core.asset import load_asset_bytes
     from neuvol.core.compress import CompressSettings, compress
     from neuvol.core.evaluator import decode
 
     start = time.perf_counter()
-    result = compress(volume, CompressSettings(ratio=ratio, time_limit=time_limit, seed=0, latent_bits=latent_bits))
+    result = compress(volume, CompressSettings(ratio=ratio, time_limit=time_limit, seed=0, **options))
     seconds = time.perf_counter() - start
     load_start = time.perf_counter()
     asset = load_asset_bytes(result.asset_bytes)
@@ -99,17 +99,6 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_atomic(path: Path, payload: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(payload)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def plot(rows: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -145,14 +134,8 @@ def plot(rows: list[dict], path: Path) -> None:
     for ax in list(axes.flat)[len(volumes):]:
         ax.set_visible(False)
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     finally:
         plt.close(fig)
 
@@ -200,12 +183,12 @@ def main(argv: list[str] | None = None) -> None:
                 rows.append(row)
                 print(markdown_table([row]).splitlines()[-1], flush=True)
                 # after every run, so an interrupted benchmark keeps what it measured
-                write_atomic(args.out / "results.json", (json.dumps(rows, indent=1) + "\n").encode())
+                atomic_write_bytes(args.out / "results.json", (json.dumps(rows, indent=1) + "\n").encode())
 
     table = markdown_table(rows)
     print()
     print(table, end="")
-    write_atomic(args.out / "results.md", table.encode())
+    atomic_write_bytes(args.out / "results.md", table.encode())
     plot(rows, args.out / "results.png")
     print(f"\nwrote {args.out / 'results.md'}, results.json, results.png")
 

@@ -6,7 +6,7 @@ or many; which is better depends on the volume (benchmarks/compression.py, "bits
 So before the real training, each candidate gets a short proxy fit — the same trainer, grid
 sized for that rate and feature count, steered to it — and the one whose proxy ends with the
 highest PSNR on its training samples (measured on the rounded grid, in the last part of its
-schedule; rate-trained candidates less PLAIN_MARGIN_DB) trains for the rest of the time. The
+schedule; plain wins a tie) trains for the rest of the time. The
 first round tries every rate of SEARCH_BITS, plain 8-bit grids among them (asset format 1's
 way, so the search can fall back to what a release before the rate term gave) at the configured
 feature count; the second tries the other FEATURE_CHOICES at the winning rate (the budget then
@@ -24,12 +24,10 @@ SEARCH_BITS: tuple[float | None, ...] = (None, 1.0, 1.5, 2.0, 3.0)
 """Coded bits per latent value to try; None is a plain 8-bit grid."""
 FEATURE_CHOICES = (16, 32)
 """Latent feature counts (multiples of 16, for the TensorCore kernel) tried at the winning rate."""
-PLAIN_MARGIN_DB = 0.5
-"""How far a rate-trained candidate's proxy must be ahead of plain grids' to be chosen. Ten-second
-fits of hydrogen 1:100 (four seeds each) measured 58.89 ± 0.22 dB plain and 57.69 ± 0.68 at 2 bits:
-a proxy's rank is noisy by about that much, and when the two are that close plain is the better
-bet (no rate passes, so more epochs in the rest of the run; the search's 2-bit pick at +0.23 dB
-ended 0.28 dB below plain's 300 s run)."""
+# No margin for plain grids: one of 0.5 dB (from the proxies' seed-to-seed spread on hydrogen
+# 1:100) made mni152 1:30 train plain, its 2-bit proxy being 0.42 dB ahead; trained for 300 s,
+# 2 bits gave 39.74 dB and plain 37.21. A short proxy underrates a rate-trained grid, which at
+# the same budget has 2-4x the texels of a plain one to train (docs/training.md, "Search").
 DEFAULT_BITS = 2.0  # without a search (no size target, or too little time for proxies)
 SEARCH_SHARE = 0.2  # of the time limit (or epochs) the proxies take together
 MIN_PROXY_SECONDS = 4.0
@@ -113,7 +111,7 @@ def search(ts, features: int, sized: Callable, fit: Callable, on_phase: Callable
         result = fit(cfg, replace(proxy, rate=rate), len(scores) * span, span)
         out.proxies.append(Proxy(bits, feats, cfg.latent_res, round(result.psnr_estimate_db, 3),
                                  round(result.seconds, 2)))
-        score = result.psnr_estimate_db - (0.0 if bits is None else PLAIN_MARGIN_DB)
+        score = result.psnr_estimate_db
         if not scores or score > max(scores):
             out.bits, out.features, out.best = bits, feats, (cfg, rate, result)
         scores.append(score)

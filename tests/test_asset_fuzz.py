@@ -9,8 +9,8 @@ or removed, then re-packed with a valid CRC), the sections (lengths, shapes, dty
 contents changed, optionally re-checksummed and re-laid out), and the bytes of the whole file
 (flips, insertions, deletions, truncation, overwritten prefix fields). Cases are loaded from
 memory (`load_asset_bytes`, which `load_asset` calls after reading the file): measured here, a
-load takes 0.03-0.11 ms from memory and 0.26-0.40 ms through a temp file, so the 10,000 cases
-take ~25 s; the file path itself is covered by every truncation of both assets below.
+load takes 0.03-0.11 ms from memory and 0.26-0.40 ms through a temp file, so the 4,000 cases
+take ~10 s; the file path itself is covered by every truncation of both assets below.
 """
 from __future__ import annotations
 

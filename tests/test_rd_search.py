@@ -10,7 +10,7 @@ import pytest
 from neuvol.core import rd_search
 from neuvol.core.config import NetworkConfig
 from neuvol.core.errors import NeuvolError
-from neuvol.core.rd_search import DEFAULT_BITS, FEATURE_CHOICES, PLAIN_MARGIN_DB, SEARCH_BITS, SEARCH_SHARE, search
+from neuvol.core.rd_search import DEFAULT_BITS, FEATURE_CHOICES, SEARCH_BITS, SEARCH_SHARE, search
 from neuvol.core.trainer import TrainSettings
 
 
@@ -79,8 +79,9 @@ def test_plain_wins_when_the_rate_term_does_not_pay():
     assert s.fitted[-1] == (None, 32)
 
 
-@pytest.mark.parametrize("lead, chosen", [(PLAIN_MARGIN_DB - 0.1, None), (PLAIN_MARGIN_DB + 0.1, 2.0)])
-def test_a_rate_must_beat_plain_by_the_margin(lead, chosen):
+@pytest.mark.parametrize("lead, chosen", [(0.0, None), (0.05, 2.0), (0.42, 2.0)])
+def test_plain_wins_only_a_tie(lead, chosen):
+    """0.42 dB: mni152 1:30's 2-bit lead, which a 0.5 dB margin for plain once threw away."""
     s = Script(scores({None: 35.0, 2.0: 35.0 + lead}))
     assert search(TS, 16, s.sized, s.fit).bits == chosen
 
