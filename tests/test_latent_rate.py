@@ -127,10 +127,10 @@ def test_the_budget_is_never_exceeded(engine_crop, budget, monkeypatch):
 def test_search_picks_one_of_its_proxies_and_records_them(engine_crop, tmp_path, capsys):
     from neuvol.core.asset import save_asset
     from neuvol.core.cli import main
-    from neuvol.core.rd_search import PLAIN_MARGIN_DB, SEARCH_BITS
+    from neuvol.core.rd_search import SEARCH_BITS
 
-    def score(p):
-        return p["psnr_db"] - (0 if p["bits"] is None else PLAIN_MARGIN_DB)
+    def score(p):  # max() keeps the first of equals, as the search does
+        return p["psnr_db"]
 
     r = compress(engine_crop, CompressSettings(ratio=12, epochs=100, seed=0))
     search = r.asset.header["latent_coding"]["search"]
