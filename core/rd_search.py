@@ -6,11 +6,11 @@ or many; which is better depends on the volume (benchmarks/compression.py, "bits
 So before the real training, each candidate gets a short proxy fit — the same trainer, grid
 sized for that rate and feature count, steered to it — and the one whose proxy ends with the
 highest PSNR on its training samples (measured on the rounded grid, in the last part of its
-schedule; plain wins a tie) trains for the rest of the time. The
-first round tries every rate of SEARCH_BITS, plain 8-bit grids among them (asset format 1's
-way, so the search can fall back to what a release before the rate term gave) at the configured
-feature count; the second tries the other FEATURE_CHOICES at the winning rate (the budget then
-gives the grid fewer or more texels).
+schedule; plain wins a tie) trains for the rest of the time. The first round tries every rate
+of SEARCH_BITS, plain 8-bit grids among them (asset format 1's way, so the search can fall back
+to what a release before the rate term gave) at the configured feature count; the second tries
+the other FEATURE_CHOICES at the winning rate (the budget then gives the grid fewer or more
+texels).
 The proxies' time is part of the time limit, so `--time-limit` still bounds the whole run, and
 their epochs are reported as progress (the bar covers the whole run). A stop requested during
 the search keeps the best proxy trained so far: a complete asset at the budget.
@@ -111,10 +111,9 @@ def search(ts, features: int, sized: Callable, fit: Callable, on_phase: Callable
         result = fit(cfg, replace(proxy, rate=rate), len(scores) * span, span)
         out.proxies.append(Proxy(bits, feats, cfg.latent_res, round(result.psnr_estimate_db, 3),
                                  round(result.seconds, 2)))
-        score = result.psnr_estimate_db
-        if not scores or score > max(scores):
+        if not scores or result.psnr_estimate_db > max(scores):
             out.bits, out.features, out.best = bits, feats, (cfg, rate, result)
-        scores.append(score)
+        scores.append(result.psnr_estimate_db)
         return True
 
     for bits in SEARCH_BITS:

@@ -129,17 +129,14 @@ def test_search_picks_one_of_its_proxies_and_records_them(engine_crop, tmp_path,
     from neuvol.core.cli import main
     from neuvol.core.rd_search import SEARCH_BITS
 
-    def score(p):  # max() keeps the first of equals, as the search does
-        return p["psnr_db"]
-
     r = compress(engine_crop, CompressSettings(ratio=12, epochs=100, seed=0))
     search = r.asset.header["latent_coding"]["search"]
     proxies = search["proxies"]
     first = proxies[:len(SEARCH_BITS)]
-    winner = max(first, key=score)["bits"]
+    winner = max(first, key=lambda p: p["psnr_db"])["bits"]  # the first of equals, as the search
     # every rate (plain among them) at 16 features, then 32 features at the first round's winner
     assert [(p["bits"], p["features"]) for p in proxies] == [(b, 16) for b in SEARCH_BITS] + [(winner, 32)]
-    best = max(proxies, key=score)
+    best = max(proxies, key=lambda p: p["psnr_db"])
     assert (search["chosen_bits_per_value"], search["chosen_features"]) == (best["bits"], best["features"])
     assert r.asset.config.latent_features == best["features"]
     assert r.asset.header["latent_coding"]["method"] == ("plain" if best["bits"] is None else "rate")
