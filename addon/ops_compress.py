@@ -30,7 +30,7 @@ def training_args(obj, output: str, ratio: float, time_limit: float, device: str
     source = training_input(obj, folder)
     args = compress_args(source.source, output, ratio, time_limit, device, max_bytes=max_bytes, shape=source.shape,
                          dtype=source.dtype, frames=source.frames, keyframe_every=obj.neuvol.keyframe_every,
-                         train_every=obj.neuvol.train_every)
+                         train_every=obj.neuvol.train_every, latent_bits=obj.neuvol.latent_coding)
     return source, args
 
 

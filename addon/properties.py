@@ -78,6 +78,16 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
     device: bpy.props.EnumProperty(name="Device", default="auto", description="Where training runs",
                                    items=[("auto", "Auto", "CUDA when the Training Python has it, else the CPU"),
                                           ("cpu", "CPU", "Train on the CPU"), ("cuda", "CUDA", "Train on the GPU")])
+    latent_coding: bpy.props.EnumProperty(
+        name="Latent Coding", default="auto",
+        description="How the latent grid is trained and stored (the CLI's --latent-bits)",
+        items=[("auto", "Auto", "Search the coded bits per value and the feature count when the time allows "
+                                "(a Time Limit of 120 s or more), else 2 bits per value; sequences: plain"),
+               ("plain", "Plain 8-bit", "8 bits per value without a rate term (asset format 1's grids)"),
+               ("1", "1 Bit", "Trained to 1 coded bit per value: the finest grid the budget buys"),
+               ("1.5", "1.5 Bits", "Trained to 1.5 coded bits per value"),
+               ("2", "2 Bits", "Trained to 2 coded bits per value"),
+               ("3", "3 Bits", "Trained to 3 coded bits per value: a coarser grid of more precise values")])
     keyframe_every: bpy.props.IntProperty(name="Keyframe Every", default=10, min=1,
                                           description="Sequences: a latent grid every K-th source frame and at the "
                                                       "last; fewer keyframes leave more bytes per grid")

@@ -75,11 +75,13 @@ def cli_command(python: str, root: str | os.PathLike, args: list[str], package: 
 def compress_args(source: str, output: str, ratio: float, time_limit: float, device: str,
                   max_bytes: int = 0, shape: tuple[int, int, int] | None = None, dtype: str = "",
                   grid: str = "", frames: str = "", keyframe_every: int = 10, train_every: int = 1,
-                  snapshot_every: float = SNAPSHOT_EVERY_S) -> list[str]:
+                  snapshot_every: float = SNAPSHOT_EVERY_S, latent_bits: str = "auto") -> list[str]:
     """CLI arguments for one compression run with JSON-lines progress.
 
     The size target is `max_bytes` when it is set (> 0), else `ratio` (the CLI takes one of them).
     `frames` (A-B[:STEP] text) makes `source` a frame pattern, trained as one sequence asset.
+    `latent_bits`: the CLI's --latent-bits (auto, plain or a number of bits), left to its default
+    when auto.
     """
     args = ["compress", source, "-o", output]
     args += ["--max-bytes", str(int(max_bytes))] if max_bytes > 0 else ["--ratio", f"{ratio:g}"]
@@ -92,6 +94,8 @@ def compress_args(source: str, output: str, ratio: float, time_limit: float, dev
         args += ["--dtype", dtype]
     if grid:
         args += ["--grid", grid]
+    if latent_bits != "auto":
+        args += ["--latent-bits", latent_bits]
     if frames:
         args += ["--frames", frames, "--keyframe-every", str(int(keyframe_every)),
                  "--train-every", str(int(train_every))]

@@ -69,6 +69,7 @@ class NEUVOL_PT_compress(_NeuralSubPanel, bpy.types.Panel):
         col.prop(s, "ratio")
         col.prop(s, "max_bytes")
         col.prop(s, "time_limit")
+        col.prop(s, "latent_coding")
         col.prop(s, "device")
         if s.source_frames:
             col.prop(s, "keyframe_every")

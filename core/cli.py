@@ -17,11 +17,15 @@ import sys
 import threading
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .backends import DEVICE_HELP, devices
 from .errors import NeuvolError
+
+if TYPE_CHECKING:  # the annotation only: the volume modules are imported when a command needs them
+    from .volume import Volume
 
 DTYPE_CHOICES = ("uint8", "uint16", "int16", "float32", "float64")
 
@@ -34,7 +38,7 @@ def _volume_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--grid", help="VDB grid name (default: density, or the only float grid)")
 
 
-def _read(path: str, args) -> "Volume":  # noqa: F821
+def _read(path: str, args) -> Volume:
     from .volume_io import read_volume
 
     return read_volume(path, shape=tuple(args.shape) if args.shape else None, dtype=args.dtype,
@@ -276,7 +280,7 @@ def _latent_line(asset) -> list[str]:
                 f"{c.get('target_bits_per_value')}), step {c.get('step')}")
     search = c.get("search") if isinstance(c, dict) else None
     if isinstance(search, dict) and search.get("proxies"):
-        tried = ", ".join(f"{_proxy_name(p)} {p.get('psnr_db')} dB" for p in search["proxies"] if isinstance(p, dict))
+        tried = ", ".join(_proxy_text(p) for p in search["proxies"] if isinstance(p, dict))
         line += f"; chosen by search of {tried}"
     return [line]
 
@@ -284,6 +288,13 @@ def _latent_line(asset) -> list[str]:
 def _proxy_name(proxy: dict) -> str:
     bits = "plain" if proxy.get("bits") is None else f"{proxy.get('bits')} b"
     return f"{bits}/{proxy['features']}F" if "features" in proxy else bits
+
+
+def _proxy_text(proxy: dict) -> str:
+    text = f"{_proxy_name(proxy)} {proxy.get('psnr_db')} dB"
+    if proxy.get("continued_db") is not None:  # a finalist's second fit (core/rd_search.py)
+        text += f" (final fit; its curve continued: {proxy['continued_db']} dB)"
+    return text
 
 
 def cmd_info(args) -> int:

@@ -3,31 +3,40 @@ latent features, to train for.
 
 A budget can buy a coarse grid of precise values or a fine grid of cheap ones, of few features
 or many; which is better depends on the volume (benchmarks/compression.py, "bits per value").
-So before the real training, each candidate gets a short proxy fit — the same trainer, grid
-sized for that rate and feature count, steered to it — and the one whose proxy ends with the
-highest PSNR on its training samples (measured on the rounded grid, in the last part of its
-schedule; plain wins a tie) trains for the rest of the time. The first round tries every rate
-of SEARCH_BITS, plain 8-bit grids among them (asset format 1's way, so the search can fall back
-to what a release before the rate term gave) at the configured feature count; the second tries
-the other FEATURE_CHOICES at the winning rate (the budget then gives the grid fewer or more
-texels).
+So before the real training, candidates get short proxy fits: the same trainer, the grid sized
+for that rate and feature count and steered to it, scored by the PSNR on its training samples
+(on the rounded grid, in the last part of its schedule).
+
+- **Screen.** Every rate of SEARCH_BITS at the configured feature count, plain 8-bit grids among
+  them (asset format 1's way, so the search can fall back to what a release before the rate term
+  gave); then the other FEATURE_CHOICES at the best rate (the budget gives that grid fewer or
+  more texels).
+- **Finals.** A short proxy judges a candidate early on its learning curve, and a rate-trained
+  grid, with 2-4x the texels of a plain one at the same budget and a step that costs in
+  proportion, is judged earliest: at heptane 1:30 plain led 3 bits by 0.77 dB after 10 s, by
+  0.11 after 30 s, and trailed by 1.04 dB after the full run (docs/training.md, "Search"). So
+  the best FINALISTS rates (each at its better feature count) fit again, LONG times longer, and
+  the two fits give each one's gain per e-fold of epochs. The finalist whose curve, continued at
+  that gain one step as long again towards the final run's epochs, ends highest trains (the
+  first of equals: plain wins a tie).
+
 The proxies' time is part of the time limit, so `--time-limit` still bounds the whole run, and
 their epochs are reported as progress (the bar covers the whole run). A stop requested during
-the search keeps the best proxy trained so far: a complete asset at the budget.
+the search keeps the best proxy trained so far: a complete asset at the budget. A run too short
+for the finals is chosen by the screen alone; one too short for the screen trains DEFAULT_BITS.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
 SEARCH_BITS: tuple[float | None, ...] = (None, 1.0, 1.5, 2.0, 3.0)
 """Coded bits per latent value to try; None is a plain 8-bit grid."""
 FEATURE_CHOICES = (16, 32)
-"""Latent feature counts (multiples of 16, for the TensorCore kernel) tried at the winning rate."""
-# No margin for plain grids: one of 0.5 dB (from the proxies' seed-to-seed spread on hydrogen
-# 1:100) made mni152 1:30 train plain, its 2-bit proxy being 0.42 dB ahead; trained for 300 s,
-# 2 bits gave 39.74 dB and plain 37.21. A short proxy underrates a rate-trained grid, which at
-# the same budget has 2-4x the texels of a plain one to train (docs/training.md, "Search").
+"""Latent feature counts (multiples of 16, for the TensorCore kernel) tried at the best rate."""
+FINALISTS = 2  # rates fitted a second time
+LONG = 3  # a finalist's second fit, in screen fits' lengths
 DEFAULT_BITS = 2.0  # without a search (no size target, or too little time for proxies)
 SEARCH_SHARE = 0.2  # of the time limit (or epochs) the proxies take together
 MIN_PROXY_SECONDS = 4.0
@@ -41,13 +50,15 @@ class Proxy:
     latent_res: tuple[int, int, int]
     psnr_db: float
     seconds: float
+    epochs: int
+    continued_db: float | None = None  # a finalist's score: its curve continued (continued())
 
 
 @dataclass
 class Outcome:
     """The search's answer: the bits (None: plain) and latent features to train for, every
-    proxy, and the best proxy's network (config, RateSettings or None, TrainResult), which a
-    run stopped during the search keeps. features None: the configured network's."""
+    proxy, and the best-trained proxy's network (config, RateSettings or None, TrainResult),
+    which a run stopped during the search keeps. features None: the configured network's."""
 
     bits: float | None
     features: int | None = None
@@ -60,22 +71,43 @@ class Outcome:
 
 
 def _other_features(features: int, vary_features: bool) -> tuple[int, ...]:
-    """The second round's feature counts."""
+    """The screen's second feature counts."""
     return tuple(f for f in FEATURE_CHOICES if f != features) if vary_features else ()
 
 
 def candidates(features: int, vary_features: bool = True) -> int:
-    """How many proxies a search for a network of `features` latent features runs at most."""
+    """How many screen proxies a search for a network of `features` latent features runs at most."""
     return len(SEARCH_BITS) + len(_other_features(features, vary_features))
 
 
-def proxy_settings(ts, count: int):
-    """TrainSettings for one of `count` proxies, or None when the run is too short to afford them."""
-    if ts.time_limit is not None:
-        share = ts.time_limit * SEARCH_SHARE / count
-        return replace(ts, time_limit=share) if share >= MIN_PROXY_SECONDS else None
-    epochs = int(ts.epochs * SEARCH_SHARE / count)
-    return replace(ts, epochs=epochs) if epochs >= MIN_PROXY_EPOCHS else None
+def plan(ts, screen: int) -> tuple[object | None, int]:
+    """TrainSettings of one screen proxy (None when the run cannot afford a screen of `screen`)
+    and how many finalists the run affords (0: the screen decides)."""
+    for finalists in (FINALISTS, 0):
+        units = screen + finalists * LONG
+        if ts.time_limit is not None:
+            share = ts.time_limit * SEARCH_SHARE / units
+            if share >= MIN_PROXY_SECONDS:
+                return replace(ts, time_limit=share), finalists
+        else:
+            epochs = int(ts.epochs * SEARCH_SHARE / units)
+            if epochs >= MIN_PROXY_EPOCHS:
+                return replace(ts, epochs=epochs), finalists
+    return None, 0
+
+
+def continued(short: Proxy, long: Proxy, final_epochs: float) -> float:
+    """`long`'s PSNR carried on towards `final_epochs` at the gain per e-fold of epochs that
+    `short` to `long` measured (none when it measured a loss: noise, not a curve), but no further
+    than that measured step again: a learning curve flattens, so a straight line through two
+    early points overshoots, and the more the further it goes. Continued all the way, hydrogen
+    1:30's 3-bit finalist outscored plain with 32 features and trained to 60.01 dB against
+    plain's 60.93; one step on, the same fits rank plain first, and heptane 1:30 still 3 bits."""
+    if long.epochs <= short.epochs or final_epochs <= long.epochs:
+        return long.psnr_db
+    step = math.log(long.epochs / short.epochs)
+    gain = max(0.0, (long.psnr_db - short.psnr_db) / step)
+    return long.psnr_db + gain * min(step, math.log(final_epochs / long.epochs))
 
 
 def search(ts, features: int, sized: Callable, fit: Callable, on_phase: Callable | None = None,
@@ -89,38 +121,76 @@ def search(ts, features: int, sized: Callable, fit: Callable, on_phase: Callable
     from .errors import NeuvolError
     from .trainer import Phase
 
-    count = candidates(features, vary_features)
-    proxy = proxy_settings(ts, count)
+    screen = candidates(features, vary_features)
+    proxy, finalists = plan(ts, screen)
     out = Outcome(DEFAULT_BITS)
     if proxy is None:
         return out
-    span = SEARCH_SHARE / count
-    scores: list[float] = []
+    unit = SEARCH_SHARE / (screen + finalists * LONG)
+    fitted: dict[tuple, Proxy] = {}  # (bits, features) -> its screen proxy
+    start = 0.0
 
-    def attempt(bits: float | None, feats: int) -> bool:
-        """Fit one proxy; False once a stop was requested."""
+    def attempt(bits: float | None, feats: int, length: int = 1) -> Proxy | None | bool:
+        """Fit one proxy `length` screen proxies long: its record, None when the budget cannot
+        hold the candidate, False once a stop was requested."""
+        nonlocal start
         if should_stop is not None and should_stop():
             return False
         try:
             cfg, rate = sized(bits, feats)
         except NeuvolError:
-            return True  # the budget has no room for a grid at this rate and feature count
+            return None  # the budget has no room for a grid at this rate and feature count
         if on_phase is not None:
             what = "plain 8-bit grid" if bits is None else f"{bits:g} bits per latent value"
-            on_phase(Phase("search", f"{what}, {feats} features, grid {'x'.join(map(str, cfg.latent_res))}"))
-        result = fit(cfg, replace(proxy, rate=rate), len(scores) * span, span)
-        out.proxies.append(Proxy(bits, feats, cfg.latent_res, round(result.psnr_estimate_db, 3),
-                                 round(result.seconds, 2)))
-        if not scores or result.psnr_estimate_db > max(scores):
-            out.bits, out.features, out.best = bits, feats, (cfg, rate, result)
-        scores.append(result.psnr_estimate_db)
-        return True
+            stage = "" if length == 1 else ", final"
+            on_phase(Phase("search", f"{what}, {feats} features, grid {'x'.join(map(str, cfg.latent_res))}{stage}"))
+        longer = replace(proxy, rate=rate, time_limit=proxy.time_limit * length if proxy.time_limit else None,
+                         epochs=proxy.epochs * length if proxy.time_limit is None else proxy.epochs)
+        result = fit(cfg, longer, start, unit * length)
+        start += unit * length
+        p = Proxy(bits, feats, cfg.latent_res, round(result.psnr_estimate_db, 3), round(result.seconds, 2),
+                  result.epochs)
+        out.proxies.append(p)
+        if out.best is None or result.psnr_estimate_db > out.best[2].psnr_estimate_db:
+            out.best = (cfg, rate, result)
+        return p
+
+    def decide(key: tuple) -> Outcome:
+        out.bits, out.features = key
+        return out
+
+    def ranked() -> list[tuple]:
+        """Each screened rate at its better feature count, best first (the first of equals)."""
+        by_rate: dict = {}
+        for k, p in fitted.items():
+            if k[0] not in by_rate or p.psnr_db > fitted[by_rate[k[0]]].psnr_db:
+                by_rate[k[0]] = k
+        return sorted(by_rate.values(), key=lambda k: -fitted[k].psnr_db)
 
     for bits in SEARCH_BITS:
-        if not attempt(bits, features):
-            return out
-    winner = out.bits
+        p = attempt(bits, features)
+        if p is False:
+            return decide(ranked()[0]) if fitted else out
+        if p is not None:
+            fitted[(bits, features)] = p
+    if not fitted:
+        return out
+    top = ranked()[0][0]
     for feats in _other_features(features, vary_features):
-        if not attempt(winner, feats):
+        p = attempt(top, feats)
+        if p is False:
             break
-    return out
+        if p is not None:
+            fitted[(top, feats)] = p
+    chosen = ranked()
+    left = ts.time_limit * (1 - SEARCH_SHARE) if ts.time_limit is not None else None
+    best_key, best_score = chosen[0], -math.inf
+    for key in sorted(chosen[:finalists], key=lambda k: SEARCH_BITS.index(k[0])):
+        p = attempt(*key, length=LONG)
+        if not p:
+            break
+        final_epochs = ts.epochs if left is None else min(ts.epochs, left * p.epochs / max(p.seconds, 1e-9))
+        p.continued_db = round(continued(fitted[key], p, final_epochs), 3)
+        if p.continued_db > best_score:
+            best_key, best_score = key, p.continued_db
+    return decide(best_key)

@@ -127,16 +127,22 @@ def test_the_budget_is_never_exceeded(engine_crop, budget, monkeypatch):
 def test_search_picks_one_of_its_proxies_and_records_them(engine_crop, tmp_path, capsys):
     from neuvol.core.asset import save_asset
     from neuvol.core.cli import main
-    from neuvol.core.rd_search import SEARCH_BITS
+    from neuvol.core.rd_search import FINALISTS, SEARCH_BITS
 
-    r = compress(engine_crop, CompressSettings(ratio=12, epochs=100, seed=0))
+    r = compress(engine_crop, CompressSettings(ratio=12, epochs=120, seed=0))
     search = r.asset.header["latent_coding"]["search"]
     proxies = search["proxies"]
     first = proxies[:len(SEARCH_BITS)]
     winner = max(first, key=lambda p: p["psnr_db"])["bits"]  # the first of equals, as the search
     # every rate (plain among them) at 16 features, then 32 features at the first round's winner
-    assert [(p["bits"], p["features"]) for p in proxies] == [(b, 16) for b in SEARCH_BITS] + [(winner, 32)]
-    best = max(proxies, key=lambda p: p["psnr_db"])
+    screen = [(b, 16) for b in SEARCH_BITS] + [(winner, 32)]
+    assert [(p["bits"], p["features"]) for p in proxies[:len(screen)]] == screen
+    # then the finals: two rates fitted three times as long (24 epochs of 120 in all), each continued
+    finals = proxies[len(screen):]
+    assert len(finals) == FINALISTS and len({p["bits"] for p in finals}) == FINALISTS
+    assert [p["epochs"] for p in proxies] == [2] * len(screen) + [6] * FINALISTS
+    assert all(p["continued_db"] >= p["psnr_db"] for p in finals)
+    best = max(finals, key=lambda p: p["continued_db"])
     assert (search["chosen_bits_per_value"], search["chosen_features"]) == (best["bits"], best["features"])
     assert r.asset.config.latent_features == best["features"]
     assert r.asset.header["latent_coding"]["method"] == ("plain" if best["bits"] is None else "rate")
@@ -144,6 +150,7 @@ def test_search_picks_one_of_its_proxies_and_records_them(engine_crop, tmp_path,
     path = tmp_path / "a.nvol"
     save_asset(r.asset, path)
     assert main(["info", str(path)]) == 0
-    assert "chosen by search of plain/16F " in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "chosen by search of plain/16F " in text and text.count("(final fit; its curve continued: ") == FINALISTS
     assert main(["info", str(path), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["latent_coding"]["search"] == search

@@ -57,6 +57,10 @@ def test_compress_args_follow_the_cli():
     args = compress_args("in.vdb", "out.nvol", 100, 30, "cpu", max_bytes=4096, grid="temperature")
     assert args[4:6] == ["--max-bytes", "4096"] and "--ratio" not in args
     assert args[-2:] == ["--grid", "temperature"]
+    # The panel's Latent Coding: auto is the CLI's default, anything else is passed on.
+    for choice, bits in (("plain", "plain"), ("1.5", 1.5), ("3", 3.0)):
+        args = compress_args("in.raw", "out.nvol", 100, 30, "cpu", latent_bits=choice)
+        assert args[-2:] == ["--latent-bits", choice] and build_parser().parse_args(args).latent_bits == bits
 
 
 def test_job_reports_progress_then_done(tmp_path):

@@ -60,6 +60,7 @@ def test_panels_through_import_training_and_result(blank, tmp_path):
     drawn = draw_panels(blank)
     assert set(drawn) == {"NEUVOL_PT_main", "NEUVOL_PT_compress", "NEUVOL_PT_look", "NEUVOL_PT_output"}
     assert ("operator", "neuvol.compress") in drawn["NEUVOL_PT_compress"].lines
+    assert ("prop", "latent_coding") in drawn["NEUVOL_PT_compress"].lines
     assert ("color_ramp", "color_ramp") in drawn["NEUVOL_PT_look"].lines
 
     ops_compress, training, jobs = addon_module("ops_compress"), addon_module("training"), addon_module("jobs")
