@@ -17,7 +17,7 @@ for that rate and feature count and steered to it, scored by the PSNR on its tra
   0.11 after 30 s, and trailed by 1.04 dB after the full run (docs/training.md, "Search"). So
   the best FINALISTS rates (each at its better feature count) fit again, LONG times longer, and
   the two fits give each one's gain per e-fold of epochs. The finalist whose curve, continued at
-  that gain one step as long again towards the final run's epochs, ends highest trains (the
+  that gain for LONG times its epochs again (the same time once more), ends highest trains (the
   first of equals: plain wins a tie).
 
 The proxies' time is part of the time limit, so `--time-limit` still bounds the whole run, and
@@ -97,17 +97,19 @@ def plan(ts, screen: int) -> tuple[object | None, int]:
 
 
 def continued(short: Proxy, long: Proxy, final_epochs: float) -> float:
-    """`long`'s PSNR carried on towards `final_epochs` at the gain per e-fold of epochs that
-    `short` to `long` measured (none when it measured a loss: noise, not a curve), but no further
-    than that measured step again: a learning curve flattens, so a straight line through two
-    early points overshoots, and the more the further it goes. Continued all the way, hydrogen
-    1:30's 3-bit finalist outscored plain with 32 features and trained to 60.01 dB against
-    plain's 60.93; one step on, the same fits rank plain first, and heptane 1:30 still 3 bits."""
+    """`long`'s PSNR carried on at the gain per e-fold of epochs that `short` to `long` measured
+    (none when it measured a loss: noise, not a curve), for LONG times its epochs again (or to
+    `final_epochs`, if sooner): where the same time once more would take it, the same span for
+    every finalist. Not all the way to the final epochs: a learning curve flattens, so a straight
+    line through two early points overshoots, the more the further it goes (hydrogen 1:30's
+    3-bit finalist then outscored plain with 32 features, and trained to 60.01 dB against
+    plain's 60.93). Not one measured step on either: a faster candidate's step is longer (engine
+    1:30: 2 bits 10 to 22 epochs, 3 bits 10 to 28, at 6.3 and 6.4 dB per e-fold), and that
+    alone had put 3 bits ahead; trained, 2 bits gave 45.82 dB, 3 bits 44.94."""
     if long.epochs <= short.epochs or final_epochs <= long.epochs:
         return long.psnr_db
-    step = math.log(long.epochs / short.epochs)
-    gain = max(0.0, (long.psnr_db - short.psnr_db) / step)
-    return long.psnr_db + gain * min(step, math.log(final_epochs / long.epochs))
+    gain = max(0.0, (long.psnr_db - short.psnr_db) / math.log(long.epochs / short.epochs))
+    return long.psnr_db + gain * min(math.log(LONG), math.log(final_epochs / long.epochs))
 
 
 def search(ts, features: int, sized: Callable, fit: Callable, on_phase: Callable | None = None,

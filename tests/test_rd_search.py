@@ -94,15 +94,18 @@ def test_the_finals_choose_the_curve_that_ends_highest():
     assert out.bits == 3.0
     plain, three = out.proxies[-2:]
     assert three.continued_db > plain.continued_db
-    # 50 epochs, then 150: the gain of that step, once more (the final run has 2400 epochs to come)
+    # 50 epochs, then 150: that gain for 450 epochs (the final run has 2400 to come)
     assert three.continued_db == pytest.approx(35.8 + (35.8 - 34.2), abs=1e-3)
     assert plain.continued_db == pytest.approx(36.0 + (36.0 - 35.0), abs=1e-3)
 
 
-def test_continued_carries_the_measured_gain_one_step_on_and_never_a_loss():
+def test_continued_carries_the_measured_gain_for_the_same_time_again_and_never_a_loss():
     short = Proxy(2.0, 16, (8, 8, 8), 30.0, 5.0, 10)
     long = replace(short, psnr_db=31.0, epochs=30)
-    assert continued(short, long, 270) == pytest.approx(32.0)  # no further than 10 -> 30 again
+    assert LONG == 3
+    assert continued(short, long, 270) == pytest.approx(32.0)  # 30 -> 90 epochs, not to 270
+    # a faster candidate's step is longer, but its span is LONG times its epochs all the same
+    assert continued(short, replace(long, epochs=20), 270) == pytest.approx(31.0 + math.log(3) / math.log(2))
     assert continued(short, long, 45) == pytest.approx(31.0 + math.log(1.5) / math.log(3))  # the final run's end
     assert continued(short, replace(long, psnr_db=29.5), 270) == 29.5  # noise, not a curve
     assert continued(short, long, 20) == 31.0  # no more epochs to come
