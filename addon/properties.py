@@ -38,6 +38,21 @@ def _redraw(self, context):
     overlay.invalidate()
 
 
+def _latent_coding_items() -> list[tuple[str, str, str]]:
+    """Auto, plain, and the rates the search tries (core/rd_search.py), as --latent-bits values."""
+    from ..core.rd_search import SEARCH_BITS, candidates, shortest_time_limit
+
+    shortest = shortest_time_limit(candidates(16))
+    items = [("auto", "Auto", f"Search the coded bits per value and the feature count when the time allows "
+                              f"(a Time Limit of {shortest:g} s or more), else 2 bits per value; sequences: plain"),
+             ("plain", "Plain 8-bit", "8 bits per value without a rate term (asset format 1's grids)")]
+    for bits in SEARCH_BITS:
+        if bits is not None:
+            items.append((f"{bits:g}", f"{bits:g} Bit{'' if bits == 1 else 's'}",
+                          f"Trained to {bits:g} coded bits per value: fewer bits buy a finer grid"))
+    return items
+
+
 class NeuvolObjectSettings(bpy.types.PropertyGroup):
     is_neural: bpy.props.BoolProperty(name="Neural Volume", default=False,
                                       description="This Empty carries a neural volume (its box is the volume's)")
@@ -81,13 +96,7 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
     latent_coding: bpy.props.EnumProperty(
         name="Latent Coding", default="auto",
         description="How the latent grid is trained and stored (the CLI's --latent-bits)",
-        items=[("auto", "Auto", "Search the coded bits per value and the feature count when the time allows "
-                                "(a Time Limit of 120 s or more), else 2 bits per value; sequences: plain"),
-               ("plain", "Plain 8-bit", "8 bits per value without a rate term (asset format 1's grids)"),
-               ("1", "1 Bit", "Trained to 1 coded bit per value: the finest grid the budget buys"),
-               ("1.5", "1.5 Bits", "Trained to 1.5 coded bits per value"),
-               ("2", "2 Bits", "Trained to 2 coded bits per value"),
-               ("3", "3 Bits", "Trained to 3 coded bits per value: a coarser grid of more precise values")])
+        items=_latent_coding_items())
     keyframe_every: bpy.props.IntProperty(name="Keyframe Every", default=10, min=1,
                                           description="Sequences: a latent grid every K-th source frame and at the "
                                                       "last; fewer keyframes leave more bytes per grid")

@@ -80,15 +80,20 @@ def candidates(features: int, vary_features: bool = True) -> int:
     return len(SEARCH_BITS) + len(_other_features(features, vary_features))
 
 
+def shortest_time_limit(screen: int, finalists: int = 0) -> float:
+    """The shortest --time-limit whose search affords `screen` screen proxies and `finalists`
+    finals, each screen proxy MIN_PROXY_SECONDS."""
+    return MIN_PROXY_SECONDS * (screen + finalists * LONG) / SEARCH_SHARE
+
+
 def plan(ts, screen: int) -> tuple[object | None, int]:
     """TrainSettings of one screen proxy (None when the run cannot afford a screen of `screen`)
     and how many finalists the run affords (0: the screen decides)."""
     for finalists in (FINALISTS, 0):
         units = screen + finalists * LONG
         if ts.time_limit is not None:
-            share = ts.time_limit * SEARCH_SHARE / units
-            if share >= MIN_PROXY_SECONDS:
-                return replace(ts, time_limit=share), finalists
+            if ts.time_limit >= shortest_time_limit(screen, finalists):
+                return replace(ts, time_limit=ts.time_limit * SEARCH_SHARE / units), finalists
         else:
             epochs = int(ts.epochs * SEARCH_SHARE / units)
             if epochs >= MIN_PROXY_EPOCHS:
