@@ -209,10 +209,6 @@ def test_sequence_training_arguments_and_progress(blank, smoke_dir, tmp_path):
                     "--device", "cpu", "--progress", "jsonl", "--snapshot-every", "3", "--frames", "1-5",
                     "--keyframe-every", "2", "--train-every", "2"]
     assert not any(folder.iterdir())  # written on the job's worker thread, not here
-    s.latent_coding = "2"  # the panel's choice reaches the CLI
-    chosen = ops_compress.training_args(obj, out, 200, 30, "cpu", 0, folder)[1]
-    assert chosen[chosen.index("--latent-bits") + 1] == "2"
-    s.latent_coding = "auto"
     source.write_handover()
     read_sequence = sys.modules[f"{MODULE}.core.sequence_io"].read_sequence
     handed, original = read_sequence(args[1], frames=[1, 2, 3, 4, 5]), read_sequence(str(smoke_dir / "smoke_####.vdb"))

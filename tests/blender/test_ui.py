@@ -64,6 +64,10 @@ def test_panels_through_import_training_and_result(blank, tmp_path):
     assert ("color_ramp", "color_ramp") in drawn["NEUVOL_PT_look"].lines
 
     ops_compress, training, jobs = addon_module("ops_compress"), addon_module("training"), addon_module("jobs")
+    obj.neuvol.latent_coding = "1.5"  # the panel's choice reaches the CLI (a raw source: every Blender has it)
+    chosen = ops_compress.training_args(obj, str(tmp_path / "a.nvol"), 50, 5, "cpu", 0, tmp_path)[1]
+    assert chosen[chosen.index("--latent-bits") + 1] == "1.5"
+    obj.neuvol.latent_coding = "auto"
     args = training.compress_args("vol.raw", str(tmp_path / "a.nvol"), 50, 5, "cpu")
     work = training.TrainingJob([sys.executable, str(FAKE_CLI), *args, "--epochs", "100000", "--delay", "0.01"])
     job = jobs.start(ops_compress.track(obj, work))
