@@ -127,7 +127,7 @@ def test_the_budget_is_never_exceeded(engine_crop, budget, monkeypatch):
 def test_search_picks_one_of_its_proxies_and_records_them(engine_crop, tmp_path, capsys):
     from neuvol.core.asset import save_asset
     from neuvol.core.cli import main
-    from neuvol.core.rd_search import FINALISTS, SEARCH_BITS
+    from neuvol.core.rd_search import FINALISTS, SEARCH_BITS, Proxy, continued
 
     r = compress(engine_crop, CompressSettings(ratio=12, epochs=120, seed=0))
     search = r.asset.header["latent_coding"]["search"]
@@ -141,7 +141,12 @@ def test_search_picks_one_of_its_proxies_and_records_them(engine_crop, tmp_path,
     finals = proxies[len(screen):]
     assert len(finals) == FINALISTS and len({p["bits"] for p in finals}) == FINALISTS
     assert [p["epochs"] for p in proxies] == [2] * len(screen) + [6] * FINALISTS
-    assert all(p["continued_db"] >= p["psnr_db"] for p in finals)
+    # each finalist's score is its screen fit and its final fit through continued(), to the
+    # final run's 120 epochs
+    screened = {(p["bits"], p["features"]): Proxy(**p) for p in proxies[:len(screen)]}
+    for p in finals:
+        short = screened[(p["bits"], p["features"])]
+        assert p["continued_db"] == round(continued(short, Proxy(**p), 120), 3)
     best = max(finals, key=lambda p: p["continued_db"])
     assert (search["chosen_bits_per_value"], search["chosen_features"]) == (best["bits"], best["features"])
     assert r.asset.config.latent_features == best["features"]
