@@ -1,7 +1,7 @@
 """Where one volume's quality stops: the grid's bits, its bytes, the network, or the training time.
 
     python benchmarks/limit.py [--volume heptane] [--ratio 100] [--time-limit 300]
-        [--runs NAME ...] [--out benchmarks/results_limit]
+        [--runs NAME ...] [--out benchmarks/results_limit/VOLUME_RATIO]
 
 When fV-SRN misses a target at a ratio (heptane: 36 dB at 1:100 where 40 was asked), the
 rate–distortion search has only chosen among grid bit depths and feature counts. This runs the
@@ -11,7 +11,8 @@ fV-SRN (its asset as saved, decoded, PSNR at every voxel):
 - every fixed bit depth at the ratio: how much the search's choice costs, if anything;
 - a ten times larger byte budget (plain 8-bit grid, the search's choice there; coded, its file
   comes out smaller than that): whether the grid's size is the limit;
-- a twice as wide network (3x64), at the ratio and at the larger budget: whether the network is;
+- a twice as wide network (3x64), at the ratio (3 bits, and with the search) and at the larger
+  budget: whether the network is;
 - three times the training time, at the ratio (with the search) and at the larger budget.
 
 Runs one after another (each needs the whole CPU); results.json is written after every run, so
@@ -47,6 +48,7 @@ RUNS = [
     *(Run(f"bits {b:g}", f"{b:g} bit{'s' * (b != 1)} per latent value", options={"latent_bits": b}) for b in (1.0, 1.5, 2.0, 3.0)),
     Run("10x bytes", "a 10x byte budget, plain grid", bytes_x=10, options={"latent_bits": "plain"}),
     Run("3x64", "network 3x64, 3 bits", options={"latent_bits": 3.0, "network": WIDE}),
+    Run("3x64 search", "network 3x64, the search", options={"network": WIDE}),
     Run("3x64 10x bytes", "network 3x64, a 10x byte budget, plain grid", bytes_x=10,
         options={"latent_bits": "plain", "network": WIDE}),
     Run("3x time", "three times the training time, the search", time_x=3),
@@ -70,13 +72,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--time-limit", type=float, default=300.0)
     parser.add_argument("--runs", nargs="+", choices=[r.name for r in RUNS], help="subset (default: all)")
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results_limit")
+    parser.add_argument("--out", type=Path, help="default: benchmarks/results_limit/VOLUME_RATIO")
     args = parser.parse_args(argv)
+    args.out = args.out or REPO / "benchmarks" / "results_limit" / f"{args.volume}_{args.ratio:g}"
 
     args.out.mkdir(parents=True, exist_ok=True)
     results = args.out / "results.json"
     rows: list[dict] = json.loads(results.read_text()) if results.exists() else []
-    rows = [r for r in rows if (r["volume"], r["base_ratio"]) == (args.volume, args.ratio)]
+    if any((r["volume"], r["base_ratio"]) != (args.volume, args.ratio) for r in rows):
+        parser.error(f"{results} holds another volume or ratio: give another --out")
     volume = load_volume(find_volume(args.data, args.volume))
     for run in RUNS:
         if args.runs and run.name not in args.runs:
