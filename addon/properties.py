@@ -40,9 +40,10 @@ def _redraw(self, context):
 
 def _latent_coding_items() -> list[tuple[str, str, str]]:
     """Auto, plain, and the rates the search tries (core/rd_search.py), as --latent-bits values."""
+    from ..core.config import NetworkConfig
     from ..core.rd_search import SEARCH_BITS, candidates, shortest_time_limit
 
-    shortest = shortest_time_limit(candidates(16))
+    shortest = shortest_time_limit(candidates(NetworkConfig().latent_features))  # the panel trains the default
     items = [("auto", "Auto", f"Search the coded bits per value and the feature count when the time allows "
                               f"(a Time Limit of {shortest:g} s or more), else 2 bits per value; sequences: plain"),
              ("plain", "Plain 8-bit", "8 bits per value without a rate term (asset format 1's grids)")]
