@@ -57,7 +57,7 @@ def openvdb_status() -> tuple[bool, str]:
     global _openvdb
     if _openvdb is None:
         from ..core.errors import NeuvolError
-        from ..core.volume_io import import_openvdb
+        from ..core.volume.files import import_openvdb
 
         expose_bundled_modules()
         try:

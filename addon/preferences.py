@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import bpy
 
-from . import compat, training_python
+from . import compat
+from .jobs import training_python
 from .package import ROOT_PACKAGE
 
 

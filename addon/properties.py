@@ -1,9 +1,9 @@
 """Properties of a neural-volume object (`object.neuvol`).
 
 A neural-volume object is an Empty drawn as a cube; its local cube [-1, 1]^3 is the volume's
-normalised box [0, 1]^3 (see `placement.py`), so moving, rotating or scaling it moves the volume.
+normalised box [0, 1]^3 (see `addon/scene/placement.py`), so moving, rotating or scaling it moves the volume.
 The asset itself is either the file at `asset_path` (`//` = next to the .blend) or, when embedded,
-the bytes in the object's ID property `neuvol_asset` (see `storage.py`).
+the bytes in the object's ID property `neuvol_asset` (see `addon/scene/storage.py`).
 """
 from __future__ import annotations
 
@@ -15,14 +15,14 @@ DTYPES = [(d, d, f"{d} voxels") for d in ("uint8", "uint16", "int16", "float32",
 
 
 def _embed_changed(self, context):
-    from .storage import sync_embedding
+    from .scene.storage import sync_embedding
 
     sync_embedding(self.id_data)
 
 
 def _final_render_changed(self, context):
-    from .native_frames import show_frames, sync_render_visibility
-    from .renderers import notice_once
+    from .render.native_volume import show_frames, sync_render_visibility
+    from .render.renderer_cache import notice_once
 
     sync_render_visibility(self.id_data)
     if self.final_render == "native":
@@ -33,15 +33,15 @@ def _final_render_changed(self, context):
 
 
 def _redraw(self, context):
-    from . import overlay
+    from .render import viewport
 
-    overlay.invalidate()
+    viewport.invalidate()
 
 
 def _latent_coding_items() -> list[tuple[str, str, str]]:
-    """Auto, plain, and the rates the search tries (core/rd_search.py), as --latent-bits values."""
-    from ..core.config import NetworkConfig
-    from ..core.rd_search import SEARCH_BITS, candidates, shortest_time_limit
+    """Auto, plain, and the rates the search tries (core/pipeline/rd_search.py), as --latent-bits values."""
+    from ..core.model.config import NetworkConfig
+    from ..core.pipeline.rd_search import SEARCH_BITS, candidates, shortest_time_limit
 
     shortest = shortest_time_limit(candidates(NetworkConfig().latent_features))  # the panel trains the default
     items = [("auto", "Auto", f"Search the coded bits per value and the feature count when the time allows "
@@ -105,7 +105,7 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
                                        description="Sequences: train on every N-th frame and the keyframes; the "
                                                    "frames in between are interpolated")
 
-    # The last training's outcome (shown in the panel; a running job's progress lives in jobs.py).
+    # The last training's outcome (shown in the panel; a running job's progress lives in addon/jobs/).
     status: bpy.props.StringProperty(name="Status", description="How the last training ended")
     psnr_db: bpy.props.FloatProperty(name="PSNR", default=0.0, precision=2,
                                      description="Peak signal-to-noise ratio of the saved asset against the source, dB")

@@ -3,8 +3,8 @@
     python benchmarks/coding.py [--volume bonsai] [--ratio 100] [--time-limit 30]
 
 Trains the volume twice at the ratio, once with plain 8-bit min/max grids and once with the rate
-term (core/latent_rate.py, 2 bits per value), then codes each grid with rANS as the asset does
-(core/section_coding.py) and with zlib, lzma and zstd, against the grid's order-0 entropy per
+term (core/train/latent_rate.py, 2 bits per value), then codes each grid with rANS as the asset does
+(core/asset/section_coding.py) and with zlib, lzma and zstd, against the grid's order-0 entropy per
 channel. Prints a markdown table (bytes, encode and decode ms, best of 5).
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ def best_of(f, *args, n=5):
 
 
 def coders():
-    from neuvol.core import section_coding
+    from neuvol.core.asset import section_coding
 
     out = [("rANS, per-channel histograms (the asset's)", section_coding.encode,
             lambda b, rows: section_coding.decode(b, *rows.shape))]
@@ -48,8 +48,8 @@ def coders():
 
 
 def main() -> None:
-    from neuvol.core import section_coding
-    from neuvol.core.compress import CompressSettings, compress
+    from neuvol.core.asset import section_coding
+    from neuvol.core.pipeline.compress import CompressSettings, compress
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--volume", default="bonsai")

@@ -8,7 +8,7 @@ source in its own dtype / ratio, and is scored with the same PSNR (baselines.psn
 reconstruction at voxel centres; fV-SRN is scored on its asset as saved, decoded by the numpy
 evaluator. fV-SRN runs as `fv-srn` (the default: rate-trained grids, bits per value chosen by the
 rate–distortion search) and, on request, `fv-srn plain` (8-bit grids without a rate term, asset
-format 1's method). Prints a markdown table and writes results.md, results.json and results.png.
+format 1's method). Prints a markdown table and writes results.md, results.json and results.png (into --out).
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from baselines import BASELINES, BudgetUnreachable, psnr
-from neuvol.core.atomic import atomic_write, atomic_write_bytes
+from neuvol.core.util.atomic import atomic_write, atomic_write_bytes
 from neuvol.core.errors import NeuvolError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,16 +43,16 @@ def find_volume(data_dir: Path, name: str) -> Path:
 
 
 def load_volume(path: Path):
-    from neuvol.core.volume_io import read_volume
+    from neuvol.core.volume.files import read_volume
 
     return read_volume(str(path))
 
 
 def run_fvsrn(volume, ratio: float, time_limit: float, options: dict) -> dict:
     """`options`: CompressSettings fields other than the defaults (FVSRN_METHODS)."""
-    from neuvol.core.asset import load_asset_bytes
-    from neuvol.core.compress import CompressSettings, compress
-    from neuvol.core.evaluator import decode
+    from neuvol.core.asset.format import load_asset_bytes
+    from neuvol.core.pipeline.compress import CompressSettings, compress
+    from neuvol.core.evaluation.evaluator import decode
 
     start = time.perf_counter()
     result = compress(volume, CompressSettings(ratio=ratio, time_limit=time_limit, seed=0, **options))

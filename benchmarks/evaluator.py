@@ -15,10 +15,10 @@ import numpy as np
 import torch
 from fma_peak import fma_peak_flops
 
-from neuvol.core.asset import Asset, LatentGrid, load_asset
-from neuvol.core.config import NetworkConfig
-from neuvol.core.evaluator import Evaluator
-from neuvol.core.model import FVSRN
+from neuvol.core.asset.format import Asset, LatentGrid, load_asset
+from neuvol.core.model.config import NetworkConfig
+from neuvol.core.evaluation.evaluator import Evaluator
+from neuvol.core.model.torch_fvsrn import FVSRN
 
 
 def random_asset(cfg: NetworkConfig) -> Asset:

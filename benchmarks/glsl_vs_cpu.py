@@ -84,15 +84,15 @@ def main() -> int:
     args = parser.parse_args()
 
     device = init_gpu()
-    from neuvol.addon.gpu_render import GlslRenderer
-    from neuvol.core.camera import Camera
-    from neuvol.core.cli_render import box_centre_and_radius
-    from neuvol.core.compress import CompressSettings, compress
-    from neuvol.core.evaluator import AssetField
-    from neuvol.core.image_metrics import psnr
-    from neuvol.core.render import RenderSettings, render
-    from neuvol.core.transfer import resolve_tf
-    from neuvol.core.volume_io import read_volume
+    from neuvol.addon.render.glsl_backend import GlslRenderer
+    from neuvol.core.render.camera import Camera
+    from neuvol.core.cli.render import box_centre_and_radius
+    from neuvol.core.pipeline.compress import CompressSettings, compress
+    from neuvol.core.evaluation.evaluator import AssetField
+    from neuvol.core.render.image_metrics import psnr
+    from neuvol.core.render.cpu_renderer import RenderSettings, render
+    from neuvol.core.render.transfer import resolve_tf
+    from neuvol.core.volume.files import read_volume
 
     volume = read_volume(ROOT.parent / "shared" / "data" / "volumes" / f"{args.volume}.raw")
     asset = compress(volume, CompressSettings(ratio=50, time_limit=args.train_s, threads=2, seed=0)).asset

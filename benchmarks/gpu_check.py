@@ -19,16 +19,16 @@ import time
 
 import numpy as np
 
-from neuvol.core.backends import driver
-from neuvol.core.backends.gpu import GpuEvaluator, GpuRenderer
-from neuvol.core.asset import Asset, LatentGrid
-from neuvol.core.bricks import compute_brick_grid
-from neuvol.core.camera import Camera
-from neuvol.core.config import NetworkConfig
-from neuvol.core.evaluator import AssetField, Evaluator
-from neuvol.core.field import fd_gradient
-from neuvol.core.render import RenderSettings, render
-from neuvol.core.transfer import resolve_tf
+from neuvol.core.backends import cuda_driver
+from neuvol.core.backends.cuda_frontend import GpuEvaluator, GpuRenderer
+from neuvol.core.asset.format import Asset, LatentGrid
+from neuvol.core.asset.bricks import compute_brick_grid
+from neuvol.core.render.camera import Camera
+from neuvol.core.model.config import NetworkConfig
+from neuvol.core.evaluation.evaluator import AssetField, Evaluator
+from neuvol.core.render.field import fd_gradient
+from neuvol.core.render.cpu_renderer import RenderSettings, render
+from neuvol.core.render.transfer import resolve_tf
 
 RESULTS: dict = {"checks": [], "timings": []}
 FAILED: list[str] = []
@@ -73,7 +73,7 @@ def synthetic_asset(cfg: NetworkConfig, dims=(256, 256, 256), seed: int = 0) -> 
 
 
 def point_sampling(asset: Asset) -> None:
-    log("point sampling vs core/evaluator.py")
+    log("point sampling vs core/evaluation/evaluator.py")
     rng = np.random.default_rng(1)
     u = rng.random((1 << 20, 3), dtype=np.float32)
     ref = Evaluator(asset).sample(u)
@@ -95,7 +95,7 @@ def point_sampling(asset: Asset) -> None:
 
 
 def add_bricks(asset: Asset) -> Asset:
-    from neuvol.core.evaluator import voxel_centres
+    from neuvol.core.evaluation.evaluator import voxel_centres
 
     x, y, z = asset.dims
     values = GpuEvaluator(asset, DEVICE).sample(voxel_centres(asset.dims)).reshape(z, y, x)
@@ -141,7 +141,7 @@ def images(asset: Asset) -> None:
 def torch_network(asset: Asset, half: bool):
     import torch
 
-    from neuvol.core.model import FVSRN
+    from neuvol.core.model.torch_fvsrn import FVSRN
 
     cfg = asset.config
     m = FVSRN(cfg).cuda()
@@ -234,11 +234,11 @@ def frame_times(asset: Asset) -> None:
 def main() -> int:
     global DEVICE, OUT
     OUT = os.environ.get("OUT", "")
-    ok, desc = driver.cuda_status()
+    ok, desc = cuda_driver.cuda_status()
     log(f"device: {desc}")
     if not ok:
         return 2
-    DEVICE = driver.CudaDevice()
+    DEVICE = cuda_driver.CudaDevice()
     RESULTS["device"] = desc
     t0 = time.perf_counter()
     asset = synthetic_asset(NetworkConfig())
@@ -256,7 +256,7 @@ def main() -> int:
     return 1 if FAILED else 0
 
 
-DEVICE: driver.CudaDevice
+DEVICE: cuda_driver.CudaDevice
 OUT = ""
 
 if __name__ == "__main__":

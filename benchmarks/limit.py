@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from compression import DEFAULT_DATA, REPO, find_volume, load_volume, run_fvsrn
-from neuvol.core.atomic import atomic_write_bytes
-from neuvol.core.config import NetworkConfig
+from neuvol.core.util.atomic import atomic_write_bytes
+from neuvol.core.model.config import NetworkConfig
 
 
 @dataclass(frozen=True)

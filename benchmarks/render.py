@@ -17,20 +17,20 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT.parent))
 
-from neuvol.core.camera import Camera  # noqa: E402
-from neuvol.core.cli_render import box_centre_and_radius  # noqa: E402
-from neuvol.core.field import GridField  # noqa: E402
-from neuvol.core.render import RenderSettings, render  # noqa: E402
-from neuvol.core.transfer import resolve_tf  # noqa: E402
-from neuvol.core.volume import Volume  # noqa: E402
+from neuvol.core.render.camera import Camera  # noqa: E402
+from neuvol.core.cli.render import box_centre_and_radius  # noqa: E402
+from neuvol.core.render.field import GridField  # noqa: E402
+from neuvol.core.render.cpu_renderer import RenderSettings, render  # noqa: E402
+from neuvol.core.render.transfer import resolve_tf  # noqa: E402
+from neuvol.core.volume.volume import Volume  # noqa: E402
 
 BONSAI = ROOT / "../shared/data/volumes/bonsai_256x256x256_uint8.raw"
 
 
 def load(asset: str | None):
     if asset:
-        from neuvol.core.asset import load_asset
-        from neuvol.core.evaluator import AssetField
+        from neuvol.core.asset.format import load_asset
+        from neuvol.core.evaluation.evaluator import AssetField
 
         a = load_asset(asset)
         return f"asset {Path(asset).name}", AssetField(a), a.normalised_to_world()

@@ -42,7 +42,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT.parent))
 
-from neuvol.core.backends.kernels import KernelVariant, fitted  # noqa: E402
+from neuvol.core.backends.cuda_variants import KernelVariant, fitted  # noqa: E402
 from neuvol.core.backends.nvrtc import compile_variant  # noqa: E402
 
 CLASSES = ("HMMA", "FFMA", "MUFU", "LDS", "TEX", "other")
@@ -106,12 +106,12 @@ def samples_per_frame(volume: str) -> float:
     128², scaled by the pixel count)."""
     import numpy as np
 
-    from neuvol.core.camera import Camera
-    from neuvol.core.cli_render import box_centre_and_radius
-    from neuvol.core.field import GridField
-    from neuvol.core.render import RenderSettings, render
-    from neuvol.core.transfer import resolve_tf
-    from neuvol.core.volume import Volume
+    from neuvol.core.render.camera import Camera
+    from neuvol.core.cli.render import box_centre_and_radius
+    from neuvol.core.render.field import GridField
+    from neuvol.core.render.cpu_renderer import RenderSettings, render
+    from neuvol.core.render.transfer import resolve_tf
+    from neuvol.core.volume.volume import Volume
 
     path = ROOT / f"../shared/data/volumes/{volume}_256x256x256_uint8.raw"
     data = np.fromfile(path, dtype=np.uint8).reshape(256, 256, 256)

@@ -28,8 +28,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 sys.path.insert(0, str(ROOT.parent))
 
-from neuvol.core.sequence_io import read_sequence  # noqa: E402
-from neuvol.core.volume_io import read_volume  # noqa: E402
+from neuvol.core.volume.sequence import read_sequence  # noqa: E402
+from neuvol.core.volume.files import read_volume  # noqa: E402
 
 PLUME = SHARED / "sequences/smoke_plume/vdb/smoke_####_64x96x64.vdb"
 BONSAI = SHARED / "volumes/bonsai_256x256x256_uint8.raw"
@@ -157,7 +157,7 @@ def main() -> None:
                                       ("2", [torchrun, "--standalone", "--nproc-per-node", "2", "-m",
                                              "neuvol.core.cli"], max(1, os.cpu_count() // 2))):
             s = compress(prefix, str(PLUME), scratch / "d.nvol", limit + ["--ratio", "200"])
-            from neuvol.core.asset import load_asset
+            from neuvol.core.asset.format import load_asset
 
             t = load_asset(scratch / "d.nvol").header["training"]
             print(f"| {name} | {threads} | {t['samples_per_second'] / 1e6:.2f} M | {s['epochs']} | "

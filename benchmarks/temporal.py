@@ -6,7 +6,7 @@
 On ../shared/data/sequences/smoke_plume (60 VDB frames), every method gets the same bytes
 (all frames' source voxel bytes / ratio) and is scored per frame with one PSNR convention: over
 the data range of the whole sequence, at the voxel centres of the frames' common box, pooled
-over frames as mean MSE first (docs/conventions.md):
+over frames as mean MSE first (../shared/docs/conventions.md):
 
 - fv-srn: one asset, a latent grid every K-th frame, trained on every N-th frame (and the
   keyframes); frames it never saw measure interpolation in time.
@@ -28,13 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
-from neuvol.core.compress import CompressSettings, compress, compress_sequence
-from neuvol.core.config import NetworkConfig
+from neuvol.core.pipeline.compress import CompressSettings, compress, compress_sequence
+from neuvol.core.model.config import NetworkConfig
 from neuvol.core.errors import NeuvolError
-from neuvol.core.evaluator import decode
-from neuvol.core.metrics import mse, psnr_from_mse
-from neuvol.core.sequence_io import parse_frames, place_in_box, read_sequence
-from neuvol.core.volume_io import read_volume
+from neuvol.core.evaluation.evaluator import decode
+from neuvol.core.evaluation.metrics import mse, psnr_from_mse
+from neuvol.core.volume.sequence import parse_frames, place_in_box, read_sequence
+from neuvol.core.volume.files import read_volume
 
 REPO = Path(__file__).resolve().parents[1]
 

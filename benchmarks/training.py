@@ -1,5 +1,5 @@
 """Training throughput on the CPU, side by side in one run on the same volume and weights:
-core/trainer.py with its fused numba step (what `neuvol compress` runs), the same trainer with
+core/train/trainer.py with its fused numba step (what `neuvol compress` runs), the same trainer with
 PyTorch autograd's step, and a textbook PyTorch fp32 step (nn.Linear, the activation as written,
 latent interpolation by indexing), for the default and the 6x48 networks; samples/s, the ratio
 against PyTorch, the share of the machine's FMA peak (benchmarks/fma_peak.py); and where a fused
@@ -23,14 +23,14 @@ sys.path.insert(0, str(ROOT.parent))
 
 from fma_peak import fma_peak_flops  # noqa: E402
 
-from neuvol.core import trainer  # noqa: E402
-from neuvol.core.config import NetworkConfig  # noqa: E402
-from neuvol.core.fused_step import FusedStep  # noqa: E402
-from neuvol.core.model import FVSRN, trilinear_corners  # noqa: E402
-from neuvol.core.sampling import CellSampler, coarse_cells  # noqa: E402
-from neuvol.core.trainer import TrainSettings, reference_at, train  # noqa: E402
-from neuvol.core.volume_io import read_volume  # noqa: E402
-from neuvol.core.working_set import TrainingFrames  # noqa: E402
+from neuvol.core.train import trainer  # noqa: E402
+from neuvol.core.model.config import NetworkConfig  # noqa: E402
+from neuvol.core.train.cpu_step import FusedStep  # noqa: E402
+from neuvol.core.model.torch_fvsrn import FVSRN, trilinear_corners  # noqa: E402
+from neuvol.core.train.sampling import CellSampler, coarse_cells  # noqa: E402
+from neuvol.core.train.trainer import TrainSettings, reference_at, train  # noqa: E402
+from neuvol.core.volume.files import read_volume  # noqa: E402
+from neuvol.core.train.working_set import TrainingFrames  # noqa: E402
 
 BATCH = 16384
 
@@ -74,7 +74,7 @@ def rate(step, seconds: float) -> float:
 
 
 def trainer_rate(frames: TrainingFrames, cfg: NetworkConfig, seconds: float, threads: int, fused: bool) -> float:
-    """Samples/s of core/trainer.train for `seconds`, with its fused step or autograd's."""
+    """Samples/s of core/train/trainer.train for `seconds`, with its fused step or autograd's."""
     factory = trainer._fused_step
     if not fused:
         trainer._fused_step = lambda *args: None

@@ -22,14 +22,14 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 # The API is re-exported lazily (PEP 562): importing one submodule (`core.environment`, which
-# must work where numba or torch is missing, or `core.volume_io`) does not load the rest.
+# must work where numba or torch is missing, or `core.volume.files`) does not load the rest.
 _EXPORTS = {
-    "Asset": "asset", "load_asset": "asset", "load_asset_bytes": "asset", "save_asset": "asset",
-    "CompressResult": "compress", "CompressSettings": "compress", "compress": "compress",
-    "compress_sequence": "compress", "NetworkConfig": "config", "NeuvolError": "errors",
-    "AssetField": "evaluator", "Evaluator": "evaluator", "decode": "evaluator", "Volume": "volume",
-    "VolumeSequence": "sequence_io", "read_sequence": "sequence_io", "read_volume": "volume_io",
-    "write_volume": "volume_io",
+    "Asset": "asset.format", "load_asset": "asset.format", "load_asset_bytes": "asset.format",
+    "save_asset": "asset.format", "CompressResult": "pipeline.compress", "CompressSettings": "pipeline.compress",
+    "compress": "pipeline.compress", "compress_sequence": "pipeline.compress", "NetworkConfig": "model.config",
+    "NeuvolError": "errors", "AssetField": "evaluation.evaluator", "Evaluator": "evaluation.evaluator",
+    "decode": "evaluation.evaluator", "Volume": "volume.volume", "VolumeSequence": "volume.sequence",
+    "read_sequence": "volume.sequence", "read_volume": "volume.files", "write_volume": "volume.files",
 }
 __all__ = sorted(_EXPORTS)
 

@@ -99,12 +99,12 @@ def report(package: str = __package__.rpartition(".")[0] or "neuvol") -> Report:
         r.problems["numba"] += (f" (this is Python {r.python}; the extension's numba is built for "
                                 f"Python {PYTHON[0]}.{PYTHON[1]})")
     if r.numpy and r.torch and r.numba:
-        attempt("core", lambda: (importlib.import_module(f"{package}.core.kernels_cpu"),
-                                 importlib.import_module(f"{package}.core.trainer")))
+        attempt("core", lambda: (importlib.import_module(f"{package}.core.cpu_kernels.forward"),
+                                 importlib.import_module(f"{package}.core.train.trainer")))
     if r.numpy:
-        volume_io = importlib.import_module(f"{package}.core.volume_io")
-        r.openvdb = attempt("openvdb", volume_io.import_openvdb) is not None
-        ok_why = attempt("gpu_render", lambda: importlib.import_module(f"{package}.core.backends.driver").cuda_status())
+        files = importlib.import_module(f"{package}.core.volume.files")
+        r.openvdb = attempt("openvdb", files.import_openvdb) is not None
+        ok_why = attempt("gpu_render", lambda: importlib.import_module(f"{package}.core.backends.cuda_driver").cuda_status())
         if ok_why is not None:
             if ok_why[0]:
                 r.gpu_render = ok_why[1]

@@ -1,7 +1,7 @@
 // fV-SRN evaluated by one warp on 32 samples at once with tensor-core mma.sync tiles
 // (docs/model.md is the network's definition; paper sec. 4.1 the scheme).
 //
-// Every shape is a compile-time constant (set with -D by core/cuda_backend.py), so all loops
+// Every shape is a compile-time constant (set with -D by core/backends/cuda_variants.py), so all loops
 // unroll and the hidden state of 32 samples lives in registers, in exactly the layout the next
 // layer's mma needs: computing Y^T = X^T W^T with m16n8k16 tiles, the accumulator of output
 // n-tiles 2k and 2k+1 *is* the A fragment of input k-tile k (PTX ISA, "Matrix fragments for
@@ -50,7 +50,7 @@ static_assert(C % 16 == 0 && C >= 16, "channels must be a multiple of 16");
 static_assert(F % 16 == 0, "latent features must be a multiple of 16");
 static_assert(L >= 1, "at least one hidden layer");
 
-// ---- shared-memory layout (bytes); core/cuda_backend.py:SmemLayout mirrors it ----
+// ---- shared-memory layout (bytes); core/backends/cuda_variants.py:SmemLayout mirrors it ----
 // W_l: C rows of (in_l + 8) halves (8 halves of padding keep the fragment loads conflict-free),
 // W_out: 8 rows (row 0 real, 1..7 zero) of C + 8 halves,
 // biases: float[L*C + 4] (b_out at L*C), then the latent affine decode float[4][F] and the warps.
@@ -556,5 +556,5 @@ __device__ __forceinline__ Warp warp_setup(unsigned char* smem, const uint4* blo
 
 }  // namespace nv
 
-// Read back by core/cuda_backend.py from the PTX to check that its layout mirror agrees.
+// Read back by core/backends/nvrtc.py from the PTX (core/backends/cuda_emulator.py from the library) to check that its layout mirror agrees.
 extern "C" __constant__ u64 nv_layout[4] = {nv::BLOB_BYTES, nv::OFF_AFFINE, nv::WARP_BYTES, nv::SMEM_BYTES};

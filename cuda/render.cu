@@ -1,5 +1,5 @@
 // Ray marcher with the network fused in (docs/rendering.md is normative; the CPU renderer in
-// core/render.py + core/raymarch.py is the reference). One thread per pixel, a warp is an 8x4
+// core/render/cpu_renderer.py + core/render/wavefront.py is the reference). One thread per pixel, a warp is an 8x4
 // pixel tile and takes one sample per ray per iteration together, because the network is
 // warp-collective; lanes whose ray is finished evaluate a dummy position and ignore it.
 // Ray set-up is float64 like the host reference; the march itself is float32 with explicit
@@ -11,7 +11,7 @@
 #error "compile with -DNV_MODE (0 dvr, 1 iso)"
 #endif
 
-// core/cuda_backend.py:RenderParams mirrors this struct (8-byte fields first).
+// core/backends/cuda_abi.py:params_struct mirrors this struct (8-byte fields first).
 struct RenderParams {
   nv::Latent lat;
   const uint4* blob;
@@ -59,9 +59,9 @@ struct Ray {
   float depth;                      // DVR: view depth where the opacity passed the threshold
   float pad[3];
 };
-static_assert(sizeof(Ray) == 96, "core/cuda_backend.py:RAY_BYTES");
+static_assert(sizeof(Ray) == 96, "core/backends/cuda_variants.py:RAY_BYTES");
 
-// docs/rendering.md §2-3, in float64 like core/render.py:_tile_rays.
+// docs/rendering.md §2-3, in float64 like core/render/cpu_renderer.py:_tile_rays.
 __device__ Ray make_ray(const RenderParams& p, int col, int row) {
   Ray r;
   const double nx = 2.0 * (col + 0.5) / p.width - 1.0;
@@ -120,7 +120,7 @@ __device__ __forceinline__ float3 at(const Ray& r, float t) {
   return make_float3(fadd(r.o[0], fmul(t, r.d[0])), fadd(r.o[1], fmul(t, r.d[1])), fadd(r.o[2], fmul(t, r.d[2])));
 }
 
-// docs/rendering.md §7 with the host's chessboard distances (core/render.py:skip_distances).
+// docs/rendering.md §7 with the host's chessboard distances (core/render/cpu_renderer.py:skip_distances).
 __device__ void skip_empty(const RenderParams& p, const Ray& r, int& k) {
   if (p.skip == nullptr) return;
   const float bsize = (float)p.brick;
@@ -158,7 +158,7 @@ __device__ __forceinline__ float next_sample(const RenderParams& p, const Ray& r
   return t;
 }
 
-// TF lookup (docs/rendering.md §4) exactly as core/raymarch.py:_texel, from float32 tables.
+// TF lookup (docs/rendering.md §4) exactly as core/render/wavefront.py:_texel, from float32 tables.
 __device__ __forceinline__ float4 tf_lookup(const RenderParams& p, float v) {
   float c = fsub(fmul(v, (float)p.tf_res), 0.5f);
   c = fminf(fmaxf(c, 0.f), (float)(p.tf_res - 1));
@@ -175,7 +175,7 @@ __device__ __forceinline__ float correct_opacity(float a_ref, float step) {
   return fsub(1.f, keep);
 }
 
-// Blinn-Phong head light (docs/rendering.md §6, core/shading.py).
+// Blinn-Phong head light (docs/rendering.md §6, core/render/shading.py).
 __device__ float3 shade(const RenderParams& p, float3 rgb, float3 gu, const Ray& r) {
   const float* m = p.inv_box3;
   const float g[3] = {gu.x * m[0] + gu.y * m[3] + gu.z * m[6], gu.x * m[1] + gu.y * m[4] + gu.z * m[7],
@@ -308,5 +308,5 @@ extern "C" __global__ void NV_BOUNDS fvsrn_render(const RenderParams p) {
   }
 }
 
-// Read back by core/cuda_backend.py from the PTX: its ctypes mirror must have this size.
+// Read back by core/backends/nvrtc.py from the PTX (core/backends/cuda_emulator.py from the library): its ctypes mirror must have this size.
 extern "C" __constant__ u64 nv_params_size = sizeof(RenderParams);

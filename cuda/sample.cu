@@ -2,7 +2,7 @@
 // One thread per sample, warps step through the samples together (the mma is warp-collective).
 #include "fvsrn.cuh"
 
-// core/cuda_backend.py:SampleParams mirrors this struct (8-byte fields first, no padding holes).
+// core/backends/cuda_abi.py:params_struct mirrors this struct (8-byte fields first, no padding holes).
 struct SampleParams {
   nv::Latent lat;            // textures, keyframe weight, time input
   const uint4* blob;         // packed weights/biases, nv::BLOB_BYTES
@@ -46,5 +46,5 @@ extern "C" __global__ void NV_BOUNDS fvsrn_sample(const SampleParams p) {
   }
 }
 
-// Read back by core/cuda_backend.py from the PTX: its ctypes mirror must have this size.
+// Read back by core/backends/nvrtc.py from the PTX (core/backends/cuda_emulator.py from the library): its ctypes mirror must have this size.
 extern "C" __constant__ u64 nv_params_size = sizeof(SampleParams);

@@ -1,5 +1,5 @@
 // The CUDA built-ins the kernels in cuda/ use, for compiling those same sources as host C++
-// (core/backends/emulator.py force-includes this header). A launch runs one block at a time;
+// (core/backends/cuda_emulator.py force-includes this header). A launch runs one block at a time;
 // every CUDA thread is a fiber (ucontext) that runs until it reaches a barrier, a warp collective
 // or its end, so __syncthreads, __syncwarp, __shfl_sync, __any_sync and mma.sync are rendezvous
 // of exactly the threads the hardware would group, checked the way hardware would punish a

@@ -1,5 +1,5 @@
 // The emulated device's scheduler and collectives (see nvemu.hpp). Compiled into every kernel
-// variant's shared library together with the kernel source; core/backends/emulator.py calls
+// variant's shared library together with the kernel source; core/backends/cuda_emulator.py calls
 // nvemu_launch_<entry> through ctypes.
 //
 // One block runs at a time. Its threads are fibers; the scheduler resumes runnable fibers in a

@@ -19,12 +19,12 @@ import numpy as np
 
 from neuvol.core import CompressSettings, NeuvolError, compress_sequence, load_asset, read_sequence, save_asset
 from neuvol.core.backends import AssetRenderer, PointSampler
-from neuvol.core.camera import Camera
-from neuvol.core.cli_render import box_centre_and_radius
-from neuvol.core.decode_io import write_decoded
-from neuvol.core.image_io import save_image
-from neuvol.core.sequence_io import parse_frames
-from neuvol.core.transfer import resolve_tf
+from neuvol.core.render.camera import Camera
+from neuvol.core.cli.render import box_centre_and_radius
+from neuvol.core.evaluation.to_files import write_decoded
+from neuvol.core.render.image_files import save_image
+from neuvol.core.volume.sequence import parse_frames
+from neuvol.core.render.transfer import resolve_tf
 
 ROOT = Path(__file__).resolve().parent.parent
 PLUME = ROOT.parent / "shared/data/sequences/smoke_plume/vdb/smoke_####_64x96x64.vdb"

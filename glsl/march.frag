@@ -2,7 +2,7 @@
  * fused in (fvsrn.glsl): DVR through the transfer function with opacity correction, early
  * termination and empty-space skipping, or the first iso-surface hit refined by bisection, with
  * Blinn-Phong head-light shading on a central-difference gradient. It follows the CUDA marcher
- * (cuda/render.cu) and the CPU reference (core/render.py, core/raymarch.py) step for step, in
+ * (cuda/render.cu) and the CPU reference (core/render/cpu_renderer.py, core/render/wavefront.py) step for step, in
  * float32 (the CPU sets rays up in float64). Outputs: premultiplied RGBA, the view depth (1e30
  * where nothing was reached) and the depth-buffer value of that depth under `frame.proj`. */
 

@@ -6,9 +6,9 @@ import zlib
 import numpy as np
 import pytest
 
-from neuvol.core.asset import PREFIX, Asset, LatentGrid, load_asset, load_asset_bytes, save_asset
-from neuvol.core.bricks import compute_brick_grid
-from neuvol.core.config import NetworkConfig
+from neuvol.core.asset.format import PREFIX, Asset, LatentGrid, load_asset, load_asset_bytes, save_asset
+from neuvol.core.asset.bricks import compute_brick_grid
+from neuvol.core.model.config import NetworkConfig
 from neuvol.core.errors import NeuvolError
 
 
@@ -128,7 +128,7 @@ def test_failed_save_keeps_the_previous_asset(tmp_path, monkeypatch):
 
     def fail(*a, **k):
         raise OSError(28, "No space left on device")
-    monkeypatch.setattr("neuvol.core.asset.os.replace", fail)
+    monkeypatch.setattr("neuvol.core.asset.format.os.replace", fail)
     with pytest.raises(NeuvolError, match="No space left"):
         save_asset(make_asset(seed=1), path)
     assert path.read_bytes() == before

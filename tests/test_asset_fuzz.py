@@ -26,7 +26,7 @@ from pathlib import Path
 
 import pytest
 
-from neuvol.core.asset import PREFIX, load_asset, load_asset_bytes
+from neuvol.core.asset.format import PREFIX, load_asset, load_asset_bytes
 from neuvol.core.errors import NeuvolError
 from support.requirements import require_module
 
@@ -46,10 +46,10 @@ def assets(shared_data) -> list[bytes]:
     fuel's box (one grid section per keyframe and a `sequence` header)."""
     import torch
 
-    from neuvol.core.compress import CompressSettings, build_asset, compress
-    from neuvol.core.config import NetworkConfig
-    from neuvol.core.model import FVSRN
-    from neuvol.core.volume_io import read_volume
+    from neuvol.core.pipeline.compress import CompressSettings, build_asset, compress
+    from neuvol.core.model.config import NetworkConfig
+    from neuvol.core.model.torch_fvsrn import FVSRN
+    from neuvol.core.volume.files import read_volume
 
     vol = read_volume(shared_data / "volumes" / "fuel_64x33x32_uint8.raw")
     net = NetworkConfig(channels=16, hidden_layers=1, latent_features=16, latent_res=(4, 4, 4))
@@ -308,12 +308,9 @@ def test_every_truncation_through_the_file(assets, tmp_path):
 def test_the_reader_never_unpickles():
     """Loading must never run code from the file: no pickle, marshal, eval/exec, np.load (which
     unpickles object arrays unless told not to) or torch.load in the reader or what it imports."""
-    import neuvol.core.asset as asset_module
+    import neuvol.core.asset.format as asset_module
 
-    core = Path(asset_module.__file__).parent
-    tree = ast.parse(Path(asset_module.__file__).read_text())
-    local = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level == 1 and n.module}
-    sources = [Path(asset_module.__file__)] + [core / f"{m}.py" for m in sorted(local)]
+    sources = _package_imports(Path(asset_module.__file__))
     banned = {"eval", "exec", "load"}  # load: np.load, torch.load, pickle.load, marshal.load
     for src in sources:
         for node in ast.walk(ast.parse(src.read_text())):
@@ -326,4 +323,26 @@ def test_the_reader_never_unpickles():
                 assert name not in banned, f"{src.name}:{node.lineno} calls {name}"
                 assert not any(k.arg == "allow_pickle" and not (isinstance(k.value, ast.Constant) and k.value.value is False)
                                for k in node.keywords), f"{src.name}:{node.lineno}"
-    assert len(sources) >= 4  # asset, atomic, bricks, config, errors: the scan found the imports
+    assert len(sources) >= 4  # format, atomic, bricks, config, errors, ...: the scan found the imports
+
+
+def _package_imports(first: Path) -> list[Path]:
+    """`first` and every module of the package it imports, directly or not (relative imports)."""
+    seen, todo = [], [first]
+    while todo:
+        src = todo.pop()
+        if src in seen:
+            continue
+        seen.append(src)
+        here = src.parent
+        for node in ast.walk(ast.parse(src.read_text())):
+            if not isinstance(node, ast.ImportFrom) or node.level == 0:
+                continue
+            base = here.parents[node.level - 2] if node.level > 1 else here
+            target = base.joinpath(*(node.module or "").split(".")) if node.module else base
+            for name in [None] + [a.name for a in node.names]:
+                path = target / name if name else target
+                for candidate in (path.with_suffix(".py"), path / "__init__.py"):
+                    if candidate.is_file():
+                        todo.append(candidate)
+    return seen

@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neuvol.core.asset import load_asset, save_asset
-from neuvol.core.atomic import atomic_write, atomic_write_bytes
+from neuvol.core.asset.format import load_asset, save_asset
+from neuvol.core.util.atomic import atomic_write, atomic_write_bytes
 from neuvol.core.errors import NeuvolError
-from neuvol.core.image_io import save_exr
-from neuvol.core.transfer import TransferFunction, save_tf
-from neuvol.core.volume_io import write_volume
+from neuvol.core.render.image_files import save_exr
+from neuvol.core.render.transfer import TransferFunction, save_tf
+from neuvol.core.volume.files import write_volume
 from test_asset import make_asset
 
 
@@ -85,7 +85,7 @@ def test_only_one_atomic_writer_exists():
     root = Path(__file__).resolve().parents[1]
     offenders = [str(p.relative_to(root)) for folder in ("core", "addon") for p in (root / folder).rglob("*.py")
                  if p.name != "atomic.py" and ("mkstemp" in p.read_text() or "os.replace(" in p.read_text())]
-    assert offenders == ["core/decode_io.py"]  # moves a finished set of files into place, all or none
+    assert offenders == ["core/evaluation/to_files.py"]  # moves a finished set of files into place, all or none
 
 
 # A child `neuvol compress` that freezes itself (SIGSTOP) at one point of saving its asset, so the

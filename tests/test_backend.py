@@ -9,15 +9,16 @@ import threading
 import numpy as np
 import pytest
 
-import neuvol.core.backends.driver as driver
-from neuvol.core import backends, cli
-from neuvol.core.asset import load_asset
+import neuvol.core.backends.cuda_driver as driver
+from neuvol.core import backends
+from neuvol.core.cli import commands
+from neuvol.core.asset.format import load_asset
 from neuvol.core.backends import AssetRenderer, PointSampler
-from neuvol.core.camera import Camera
+from neuvol.core.render.camera import Camera
 from neuvol.core.errors import BackendError, DriverError, KernelCompileError, NeuvolError
-from neuvol.core.evaluator import Evaluator, decode
-from neuvol.core.transfer import resolve_tf
-from neuvol.core.volume_io import read_volume
+from neuvol.core.evaluation.evaluator import Evaluator, decode
+from neuvol.core.render.transfer import resolve_tf
+from neuvol.core.volume.files import read_volume
 from support.backends import fake_backend
 from test_render_cli import random_asset
 
@@ -73,7 +74,7 @@ def test_auto_without_gpu_says_why_and_matches_the_evaluator(tmp_path, no_gpu):
 
 
 def test_auto_never_picks_the_emulator(tmp_path, no_gpu, monkeypatch):
-    import neuvol.core.backends.emulator as emulator
+    import neuvol.core.backends.cuda_emulator as emulator
 
     monkeypatch.setattr(emulator, "emulator_status", lambda: pytest.fail("auto asked the emulator"))
     assert PointSampler(load_asset(random_asset(tmp_path / "a.nvol")), "auto").backend == "cpu"
@@ -119,12 +120,12 @@ def test_a_python_bug_in_the_gpu_path_is_not_papered_over(tmp_path):
 def test_decode_and_evaluate_cli_take_a_device(tmp_path, capsys, no_gpu):
     asset = random_asset(tmp_path / "a.nvol")
     out = tmp_path / "a.npy"
-    assert cli.main(["decode", str(asset), "-o", str(out)]) == 0
+    assert commands.main(["decode", str(asset), "-o", str(out)]) == 0
     assert "neuvol: evaluating on the CPU (no NVIDIA driver" in capsys.readouterr().err
-    assert cli.main(["decode", str(asset), "-o", str(tmp_path / "b.npy"), "--device", "cpu"]) == 0
+    assert commands.main(["decode", str(asset), "-o", str(tmp_path / "b.npy"), "--device", "cpu"]) == 0
     assert capsys.readouterr().err == ""
     assert np.array_equal(read_volume(out).data, read_volume(tmp_path / "b.npy").data)
-    assert cli.main(["evaluate", str(asset), str(out), "--device", "cuda"]) == 2
+    assert commands.main(["evaluate", str(asset), str(out), "--device", "cuda"]) == 2
     assert "neuvol: error: cuda requested but not usable: no NVIDIA driver" in capsys.readouterr().err
 
 
@@ -189,7 +190,7 @@ def test_the_warps_per_block_follow_the_devices_shared_memory():
     """RTX 30xx/40xx offer 99 KB per block, A100 163 KB, H100 227 KB: a variant gets as many warps
     as the device allows (a fixed 160 KB gave the 2x128 marcher 4 warps, 128 KB, which a 99 KB
     GPU cannot launch, so auto fell back to the CPU where one warp fits)."""
-    from neuvol.core.backends.kernels import KernelVariant, SmemLayout, fitted
+    from neuvol.core.backends.cuda_variants import KernelVariant, SmemLayout, fitted
 
     v = KernelVariant("render", 128, 2, 16, gradient="fd")
     assert fitted(v, 99 * 1024).warps == 1 and fitted(v, 163 * 1024).warps == 4

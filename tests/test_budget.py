@@ -2,13 +2,13 @@
 import numpy as np
 import pytest
 
-from neuvol.core.budget import BRICK_SHARE, HEADER_RESERVE, choose_brick, fit_latent_res
-from neuvol.core.bricks import brick_grid_bytes
-from neuvol.core.compress import build_asset
-from neuvol.core.config import NetworkConfig
+from neuvol.core.pipeline.budget import BRICK_SHARE, HEADER_RESERVE, choose_brick, fit_latent_res
+from neuvol.core.asset.bricks import brick_grid_bytes
+from neuvol.core.pipeline.compress import build_asset
+from neuvol.core.model.config import NetworkConfig
 from neuvol.core.errors import NeuvolError
-from neuvol.core.model import FVSRN
-from neuvol.core.volume import Volume
+from neuvol.core.model.torch_fvsrn import FVSRN
+from neuvol.core.volume.volume import Volume
 
 DIMS = [(256, 256, 128), (64, 96, 64), (302, 302, 302), (193, 229, 193), (66, 66, 66)]
 RATIOS = [10, 30, 100, 300]
@@ -66,7 +66,7 @@ def test_real_asset_file_fits(tmp_path):
     asset = build_asset(FVSRN(cfg), cfg, vol, (0.0, 3.0), {"source": {"name": "smoke_0001_64x96x64.vdb", "sha256": "f" * 64},
                                                             "training": {"epochs": 123456, "seconds": 299.99},
                                                             "quality": {"psnr_db": 41.123, "max_abs_error": 0.1234567, "ratio": 200.1}})
-    from neuvol.core.bricks import compute_brick_grid
+    from neuvol.core.asset.bricks import compute_brick_grid
     asset.bricks = compute_brick_grid(np.zeros(dims[::-1], np.float32), brick)
     assert len(asset.to_bytes()) <= limit
 

@@ -1,10 +1,10 @@
-"""Camera geometry against formulas written independently of core/camera.py."""
+"""Camera geometry against formulas written independently of core/render/camera.py."""
 import math
 
 import numpy as np
 import pytest
 
-from neuvol.core.camera import Camera, look_at, orthographic_matrix, perspective_matrix
+from neuvol.core.render.camera import Camera, look_at, orthographic_matrix, perspective_matrix
 from neuvol.core.errors import NeuvolError
 
 

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from neuvol.core.cli import main
-from neuvol.core.metrics import psnr
-from neuvol.core.volume_io import read_volume
+from neuvol.core.evaluation.metrics import psnr
+from neuvol.core.volume.files import read_volume
 from support.cli import FUEL, run
 
 EPOCHS = 15  # ~35 dB on fuel at 1:5 (6 epochs gave 22.6 dB, too near the 19-20 dB of trivial fields)
@@ -157,7 +157,7 @@ def test_bad_inputs_exit_2_and_write_nothing(tmp_path, capsys, shared_data):
 
 
 def test_empty_vdb_is_a_user_error(tmp_path, capsys):
-    from neuvol.core.volume_io import import_openvdb
+    from neuvol.core.volume.files import import_openvdb
 
     vdb = import_openvdb()
     grid = vdb.FloatGrid()

@@ -12,10 +12,10 @@ from support.requirements import require_module  # noqa: E402
 
 require_module("cuda.bindings.nvrtc", "NVRTC compiles the CUDA kernels")
 
-from neuvol.core.backends import abi, driver, kernels as cb, nvrtc  # noqa: E402
-from neuvol.core.cli_cuda import add_commands  # noqa: E402
-from neuvol.core.config import NetworkConfig  # noqa: E402
-from neuvol.core.cuda_check import run_check  # noqa: E402
+from neuvol.core.backends import cuda_abi, cuda_driver, cuda_variants as cb, nvrtc  # noqa: E402
+from neuvol.core.cli.cuda import add_commands  # noqa: E402
+from neuvol.core.model.config import NetworkConfig  # noqa: E402
+from neuvol.core.backends.cuda_check import run_check  # noqa: E402
 
 ARCHS = ["sm_80", "sm_90"]
 
@@ -101,17 +101,17 @@ def test_params_struct_sizes_match_kernels():
     # compile_variant checks both mirrors against the PTX and raises on a mismatch
     for v in (cb.KernelVariant("sample", 32, 3, 16, gradient="fd"), cb.KernelVariant("render", 48, 6, 32)):
         k = nvrtc.compile_variant(v, "sm_90")
-        assert nvrtc._ptx_constant(k.ptx, "nv_params_size")[0] == __import__("ctypes").sizeof(abi.params_struct(v))
+        assert nvrtc._ptx_constant(k.ptx, "nv_params_size")[0] == __import__("ctypes").sizeof(cuda_abi.params_struct(v))
 
 
 def test_cuda_status_gives_a_one_line_reason():
-    ok, reason = driver.cuda_status()
+    ok, reason = cuda_driver.cuda_status()
     assert reason and "\n" not in reason
 
 
 def test_cli_cuda_check_json(capsys, monkeypatch):
     monkeypatch.setattr(cb, "check_variants", _representative)
-    import neuvol.core.cuda_check as cc
+    import neuvol.core.backends.cuda_check as cc
     monkeypatch.setattr(cc, "check_variants", _representative)
     parser = argparse.ArgumentParser()
     add_commands(parser.add_subparsers(dest="command"))

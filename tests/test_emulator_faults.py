@@ -9,9 +9,9 @@ import shutil
 import numpy as np
 import pytest
 
-from neuvol.core.backends import emulator
-from neuvol.core.backends.gpu import GpuEvaluator
-from neuvol.core.backends.kernels import CUDA_DIR
+from neuvol.core.backends import cuda_emulator
+from neuvol.core.backends.cuda_frontend import GpuEvaluator
+from neuvol.core.paths import CUDA_DIR
 from neuvol.core.errors import EmulatorFault
 from support.requirements import require
 from test_render_cli import random_asset
@@ -21,21 +21,21 @@ HEADER = "fvsrn.cuh"
 
 @pytest.fixture
 def asset(tmp_path):
-    ok, why = emulator.emulator_status()
+    ok, why = cuda_emulator.emulator_status()
     require(ok, why)
-    from neuvol.core.asset import load_asset
+    from neuvol.core.asset.format import load_asset
 
     return load_asset(random_asset(tmp_path / "a.nvol"))
 
 
 def broken(tmp_path, old: str, new: str):
-    """A copy of cuda/ with `old` replaced by `new` once in fvsrn.cuh (the edit must apply)."""
+    """A copy of cuda/ with `old` replaced by `new` once in cuda/fvsrn.cuh (the edit must apply)."""
     folder = tmp_path / "cuda"
     shutil.copytree(CUDA_DIR, folder)
     text = (folder / HEADER).read_text()
     assert text.count(old) == 1, old
     (folder / HEADER).write_text(text.replace(old, new))
-    return emulator.EmulatedDevice(sources=folder, seed=3)
+    return cuda_emulator.EmulatedDevice(sources=folder, seed=3)
 
 
 def sample(asset, device, n=64):
@@ -43,7 +43,7 @@ def sample(asset, device, n=64):
 
 
 def test_the_real_kernels_run_clean(asset):
-    values = sample(asset, emulator.EmulatedDevice(seed=3))
+    values = sample(asset, cuda_emulator.EmulatedDevice(seed=3))
     assert np.all(np.isfinite(values))
 
 
@@ -79,6 +79,6 @@ def test_a_missing_warp_barrier_shows_up(asset, tmp_path):
     """Without the __syncwarp between writing the staging rows and reading them across lanes,
     a lane reads rows the others have not written yet (poison, NaN) in the shuffled order."""
     device = broken(tmp_path, "  encode(row, u, lat, aff);\n  __syncwarp();", "  encode(row, u, lat, aff);")
-    good = sample(asset, emulator.EmulatedDevice(seed=3))
+    good = sample(asset, cuda_emulator.EmulatedDevice(seed=3))
     bad = sample(asset, device)
     assert not np.array_equal(np.nan_to_num(bad, nan=-1.0), good)

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neuvol.core.backends import emulator
-from neuvol.core.backends.kernels import CUDA_DIR
+from neuvol.core.backends import cuda_emulator
+from neuvol.core.paths import CUDA_DIR
 from support.requirements import require
 
 HERE = Path(__file__).resolve().parent / "emulator"
@@ -27,13 +27,13 @@ class FragParams(ctypes.Structure):
 
 @pytest.fixture(scope="module")
 def fragments():
-    ok, why = emulator.emulator_status()
+    ok, why = cuda_emulator.emulator_status()
     require(ok, why)
     defines = {"NV_CHANNELS": 16, "NV_HIDDEN": 1, "NV_LATENT": 16, "NV_ACT": 0, "NV_GRAD": 0, "NV_FP32ACC": 1,
                "NV_WARPS": 1}
-    path = emulator.build(emulator.launcher("fragments", "FragParams", "fragments.cu"), [HERE, CUDA_DIR],
+    path = cuda_emulator.build(cuda_emulator.launcher("fragments", "FragParams", "fragments.cu"), [HERE, CUDA_DIR],
                           defines, "fragments")
-    lib = emulator.Library(path)
+    lib = cuda_emulator.Library(path)
     assert ctypes.c_uint64.in_dll(lib.dll, "nv_params_size").value == ctypes.sizeof(FragParams)
     return lib
 
@@ -52,7 +52,7 @@ def run(lib, a, b, c, f16acc=False, v=None, src=None, pred_lane=-1, texture=None
     shfl, anyr = buf(np.zeros(32), np.float32), buf(np.zeros(32), np.int32)
     uvw = buf(np.zeros((0, 3)) if uvw is None else uvw, np.float32)
     texout = buf(np.zeros((len(uvw), 4)), np.float32)
-    tex = emulator.HostTexture(np.zeros((1, 1, 1, 4), np.uint8) if texture is None else texture)
+    tex = cuda_emulator.HostTexture(np.zeros((1, 1, 1, 4), np.uint8) if texture is None else texture)
     handles = buf([tex.handle], np.uint64)
     ptr = lambda x: x.ctypes.data  # noqa: E731
     p = FragParams(ptr(buf(a, np.float32)), ptr(buf(b, np.float32)), ptr(buf(c, np.float32)), ptr(d), ptr(v),

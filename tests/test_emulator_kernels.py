@@ -18,18 +18,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from neuvol.core.backends import emulator
-from neuvol.core.backends.gpu import GpuEvaluator, GpuRenderer
-from neuvol.core.camera import Camera
-from neuvol.core.cli_render import box_centre_and_radius
-from neuvol.core.compress import CompressSettings, compress, compress_sequence
-from neuvol.core.config import NetworkConfig
-from neuvol.core.evaluator import AssetField, Evaluator
-from neuvol.core.image_metrics import psnr
-from neuvol.core.render import RenderSettings, render
-from neuvol.core.sequence_io import read_sequence
-from neuvol.core.transfer import resolve_tf
-from neuvol.core.volume_io import read_volume
+from neuvol.core.backends import cuda_emulator
+from neuvol.core.backends.cuda_frontend import GpuEvaluator, GpuRenderer
+from neuvol.core.render.camera import Camera
+from neuvol.core.cli.render import box_centre_and_radius
+from neuvol.core.pipeline.compress import CompressSettings, compress, compress_sequence
+from neuvol.core.model.config import NetworkConfig
+from neuvol.core.evaluation.evaluator import AssetField, Evaluator
+from neuvol.core.render.image_metrics import psnr
+from neuvol.core.render.cpu_renderer import RenderSettings, render
+from neuvol.core.volume.sequence import read_sequence
+from neuvol.core.render.transfer import resolve_tf
+from neuvol.core.volume.files import read_volume
 from support.requirements import require, require_module
 
 POINT_BOUND = {True: 4e-3, False: 1.5e-2}  # fp32 / fp16 accumulation
@@ -37,9 +37,9 @@ POINT_BOUND = {True: 4e-3, False: 1.5e-2}  # fp32 / fp16 accumulation
 
 @pytest.fixture(scope="module")
 def device():
-    ok, why = emulator.emulator_status()
+    ok, why = cuda_emulator.emulator_status()
     require(ok, why)
-    return emulator.EmulatedDevice(seed=1)
+    return cuda_emulator.EmulatedDevice(seed=1)
 
 
 _ASSETS: dict = {}

@@ -3,12 +3,12 @@ import numpy as np
 import pytest
 import torch
 
-from neuvol.core.asset import Asset
-from neuvol.core.compress import build_asset
-from neuvol.core.config import NetworkConfig
-from neuvol.core.evaluator import AssetField, Evaluator, decode, voxel_centres
-from neuvol.core.model import FVSRN
-from neuvol.core.volume import Volume
+from neuvol.core.asset.format import Asset
+from neuvol.core.pipeline.compress import build_asset
+from neuvol.core.model.config import NetworkConfig
+from neuvol.core.evaluation.evaluator import AssetField, Evaluator, decode, voxel_centres
+from neuvol.core.model.torch_fvsrn import FVSRN
+from neuvol.core.volume.volume import Volume
 
 
 def torch_twin(cfg: NetworkConfig, seed: int = 0, keyframes: int = 1):
@@ -138,13 +138,13 @@ def test_the_evaluator_needs_only_numpy_and_numba(tmp_path):
 
     cfg = NetworkConfig(channels=16, hidden_layers=2, latent_features=16, latent_res=(4, 4, 4))
     _, asset = torch_twin(cfg)
-    from neuvol.core.asset import save_asset
+    from neuvol.core.asset.format import save_asset
 
     path = tmp_path / "a.nvol"
     save_asset(asset, path)
     # None in sys.modules makes any import of them fail, as in Blender where they are not installed.
     code = ("import sys; sys.modules['torch'] = sys.modules['scipy'] = None;"
-            "from neuvol.core.asset import load_asset; from neuvol.core.evaluator import decode;"
+            "from neuvol.core.asset.format import load_asset; from neuvol.core.evaluation.evaluator import decode;"
             f"v = decode(load_asset({str(path)!r}), (8, 8, 8)); print(v.shape)")
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0 and "(8, 8, 8)" in run.stdout, run.stderr[-2000:]

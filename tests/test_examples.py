@@ -7,7 +7,7 @@ import pytest
 
 from support.requirements import require_module
 
-from neuvol.core.volume_io import read_volume
+from neuvol.core.volume.files import read_volume
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from neuvol.core.cli import main
-from neuvol.core.decode_io import box_index_to_world, decoded_file_problem
-from neuvol.core.image_io import image_problem, load_exr, load_png, save_exr, save_png
-from neuvol.core.volume_io import read_volume
+from neuvol.core.evaluation.to_files import box_index_to_world, decoded_file_problem
+from neuvol.core.render.image_files import image_problem, load_exr, load_png, save_exr, save_png
+from neuvol.core.volume.files import read_volume
 from test_render_cli import random_asset
 from support.cli import SMOKE, run
 
@@ -186,7 +186,7 @@ def test_decode_frames_resumes(plume, tmp_path, capsys, ext):
 
 
 def test_decoded_file_problem_names_what_is_wrong(plume, tmp_path, capsys):
-    from neuvol.core.asset import load_asset
+    from neuvol.core.asset.format import load_asset
 
     asset = load_asset(plume)
     assert run(capsys, "decode", plume, "--time", "21", "-o", tmp_path / "a.vdb")[0] == 0
@@ -227,8 +227,8 @@ def test_image_problem_finds_every_cut_and_the_wrong_kind(tmp_path):
 def test_a_gpu_renderer_is_built_once_and_given_each_frames_time(plume, tmp_path, capsys):
     """The renderer (here a stand-in GPU backend) is made once for the range; each frame only
     passes its own time, and a frame equals that backend's `--time` render."""
-    from neuvol.core.evaluator import AssetField
-    from neuvol.core.render import render
+    from neuvol.core.evaluation.evaluator import AssetField
+    from neuvol.core.render.cpu_renderer import render
     from support.backends import fake_backend
 
     made, times = [], []

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 import torch
 
-from neuvol.core import trainer
-from neuvol.core.config import NetworkConfig
-from neuvol.core.fused_step import FusedStep
-from neuvol.core.model import FVSRN
-from neuvol.core.trainer import TrainSettings, reference_at, train
+from neuvol.core.train import trainer
+from neuvol.core.model.config import NetworkConfig
+from neuvol.core.train.cpu_step import FusedStep
+from neuvol.core.model.torch_fvsrn import FVSRN
+from neuvol.core.train.trainer import TrainSettings, reference_at, train
 
 CONFIGS = [
     NetworkConfig(latent_res=(6, 7, 5)),
@@ -134,7 +134,7 @@ def test_same_batch_same_gradients_bit_for_bit():
 def test_training_with_the_fused_step_matches_autograd(shared_data, monkeypatch):
     """Same seed, same schedule, same samples: the fused step's network is as good as
     autograd's (the two differ only in float rounding and Adam's summation order)."""
-    from neuvol.core.volume_io import read_volume
+    from neuvol.core.volume.files import read_volume
 
     vol = read_volume(shared_data / "volumes" / "neghip_66x66x66_uint8.raw")
     data = vol.data.astype(np.float32) / 255.0
@@ -152,8 +152,8 @@ def test_training_with_the_fused_step_matches_autograd(shared_data, monkeypatch)
 def test_rate_training_is_the_same_with_either_step(shared_data, monkeypatch):
     """With the rate term the fused step reads the noisy (then rounded) table and autograd
     carries the gradient through it straight to the values: the same training either way."""
-    from neuvol.core.latent_rate import RateSettings
-    from neuvol.core.volume_io import read_volume
+    from neuvol.core.train.latent_rate import RateSettings
+    from neuvol.core.volume.files import read_volume
 
     vol = read_volume(shared_data / "volumes" / "neghip_66x66x66_uint8.raw")
     data = vol.data.astype(np.float32) / 255.0

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neuvol.core.asset import PREFIX, load_asset
+from neuvol.core.asset.format import PREFIX, load_asset
 from neuvol.core.cli import main
-from neuvol.core.evaluator import Evaluator
-from neuvol.core.image_io import load_exr
+from neuvol.core.evaluation.evaluator import Evaluator
+from neuvol.core.render.image_files import load_exr
 
 GOLDEN = Path(__file__).parent / "golden"
 RENDER = ["--width", "24", "--height", "16", "--yaw", "40", "--pitch", "25", "--tf", "smoke", "--step", "0.5"]

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from neuvol.core.errors import NeuvolError
-from neuvol.core.image_io import load_exr, load_png, save_exr, save_image, save_png, srgb_decode, srgb_encode
-from neuvol.core.image_metrics import psnr, ssim
+from neuvol.core.render.image_files import load_exr, load_png, save_exr, save_image, save_png, srgb_decode, srgb_encode
+from neuvol.core.render.image_metrics import psnr, ssim
 
 
 def premultiplied(rng, h=12, w=9):

@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from neuvol.core import kernels_rate
-from neuvol.core.asset import load_asset_bytes
-from neuvol.core.compress import CompressSettings, compress
-from neuvol.core.latent_rate import LEVEL_WINDOW, LatentRate, RateSettings
-from neuvol.core.section_coding import entropy_bits
+from neuvol.core.cpu_kernels import rate as rate_kernels
+from neuvol.core.asset.format import load_asset_bytes
+from neuvol.core.pipeline.compress import CompressSettings, compress
+from neuvol.core.train.latent_rate import LEVEL_WINDOW, LatentRate, RateSettings
+from neuvol.core.asset.section_coding import entropy_bits
 
-from neuvol.core.volume import Volume
-from neuvol.core.volume_io import read_volume
+from neuvol.core.volume.volume import Volume
+from neuvol.core.volume.files import read_volume
 
 
 def table(rows=3000, seed=0):
@@ -25,31 +25,31 @@ def test_noise_is_within_half_a_step_and_the_gradient_sees_the_same_noise():
     fwd, grad = np.empty_like(tab), np.zeros_like(tab)
     step, seed = np.float32(0.0625), np.uint64(12345)
     weight = np.linspace(1, 2, 16).astype(np.float32)
-    kernels_rate.forward_table(tab, fwd, step, seed, False, 0, tab.shape[0])
+    rate_kernels.forward_table(tab, fwd, step, seed, False, 0, tab.shape[0])
     noise = (fwd - tab) / step
     assert np.abs(noise).max() <= 0.5 + 1e-4 and abs(noise.mean()) < 0.01 and 0.08 < noise.var() < 0.087
-    kernels_rate.add_rate_gradient(tab, grad, weight, step, seed, 0, tab.shape[0])
+    rate_kernels.add_rate_gradient(tab, grad, weight, step, seed, 0, tab.shape[0])
     assert np.array_equal(grad, np.sign(fwd) * weight)
     # rows split between calls give the same noise (threads may share a table)
     part = np.empty_like(tab)
-    kernels_rate.forward_table(tab, part, step, seed, False, 0, 1000)
-    kernels_rate.forward_table(tab, part, step, seed, False, 1000, tab.shape[0])
+    rate_kernels.forward_table(tab, part, step, seed, False, 0, 1000)
+    rate_kernels.forward_table(tab, part, step, seed, False, 1000, tab.shape[0])
     assert np.array_equal(part, fwd)
-    kernels_rate.forward_table(tab, part, step, seed + np.uint64(1), False, 0, tab.shape[0])
+    rate_kernels.forward_table(tab, part, step, seed + np.uint64(1), False, 0, tab.shape[0])
     assert not np.array_equal(part, fwd)
 
 
 def test_hard_phase_shows_the_rounded_values():
     tab = table()
     fwd = np.empty_like(tab)
-    kernels_rate.forward_table(tab, fwd, np.float32(0.0625), np.uint64(1), True, 0, tab.shape[0])
+    rate_kernels.forward_table(tab, fwd, np.float32(0.0625), np.uint64(1), True, 0, tab.shape[0])
     assert np.array_equal(fwd, np.rint(tab / np.float32(0.0625)).astype(np.float32) * np.float32(0.0625))
 
 
 def test_level_counts_and_entropy_match_numpy():
     tab = table(4000)
     counts = np.zeros((2, 16, LEVEL_WINDOW), np.int64)
-    kernels_rate.level_counts(tab, 2000, np.float32(0.125), counts)
+    rate_kernels.level_counts(tab, 2000, np.float32(0.125), counts)
     q = np.rint(tab / 0.125).astype(np.int64)
     expect = 0.0
     for k in range(2):
@@ -110,7 +110,7 @@ def test_rate_training_beats_plain_8bit_at_the_same_budget(shared_data):
 def test_the_budget_is_never_exceeded(engine_crop, budget, monkeypatch):
     """Even when training overshoots its rate (forced here by steering to 40 % more bits than
     the budget leaves), the final fit widens the step until the file fits."""
-    from neuvol.core import compress as compress_module
+    from neuvol.core.pipeline import compress as compress_module
 
     original = compress_module._rate
 
@@ -125,9 +125,9 @@ def test_the_budget_is_never_exceeded(engine_crop, budget, monkeypatch):
 
 
 def test_search_picks_one_of_its_proxies_and_records_them(engine_crop, tmp_path, capsys):
-    from neuvol.core.asset import save_asset
+    from neuvol.core.asset.format import save_asset
     from neuvol.core.cli import main
-    from neuvol.core.rd_search import FINALISTS, SEARCH_BITS, Proxy, continued
+    from neuvol.core.pipeline.rd_search import FINALISTS, SEARCH_BITS, Proxy, continued
 
     r = compress(engine_crop, CompressSettings(ratio=12, epochs=120, seed=0))
     search = r.asset.header["latent_coding"]["search"]

@@ -1,4 +1,4 @@
-"""The rate–distortion search's control flow (core/rd_search.py) with a scripted trainer: which
+"""The rate–distortion search's control flow (core/pipeline/rd_search.py) with a scripted trainer: which
 candidates it fits, in which order, how the finals choose, what it keeps when one does not fit
 the budget or a stop comes. test_latent_rate.py runs it end to end on a real volume."""
 from __future__ import annotations
@@ -8,12 +8,12 @@ from dataclasses import dataclass, replace
 
 import pytest
 
-from neuvol.core import rd_search
-from neuvol.core.config import NetworkConfig
+from neuvol.core.pipeline import rd_search
+from neuvol.core.model.config import NetworkConfig
 from neuvol.core.errors import NeuvolError
-from neuvol.core.rd_search import (DEFAULT_BITS, FEATURE_CHOICES, FINALISTS, LONG, SEARCH_BITS, SEARCH_SHARE, Proxy,
+from neuvol.core.pipeline.rd_search import (DEFAULT_BITS, FEATURE_CHOICES, FINALISTS, LONG, SEARCH_BITS, SEARCH_SHARE, Proxy,
                                    continued, search)
-from neuvol.core.trainer import TrainSettings
+from neuvol.core.train.trainer import TrainSettings
 
 
 @dataclass
@@ -61,7 +61,7 @@ def scores(first: dict, second: dict | None = None) -> dict:
     return out
 
 
-TS = TrainSettings(time_limit=300.0, epochs=10**9)  # as core/compress.py sets a time-limited run
+TS = TrainSettings(time_limit=300.0, epochs=10**9)  # as core/pipeline/compress.py sets a time-limited run
 
 
 def test_every_rate_then_the_other_feature_count_at_the_best_then_the_finals():
@@ -175,7 +175,7 @@ def test_given_features_are_kept():
 
 
 def test_a_network_without_a_grid_has_nothing_to_search():
-    from neuvol.core.compress import CompressSettings, _choose_bits
+    from neuvol.core.pipeline.compress import CompressSettings, _choose_bits
 
     def fit(*_):
         raise AssertionError("no proxy should train")
@@ -184,7 +184,8 @@ def test_a_network_without_a_grid_has_nothing_to_search():
 
 
 def test_the_cli_keeps_explicit_latent_features(monkeypatch, tmp_path):
-    from neuvol.core import cli, compress as compress_module
+    from neuvol.core.cli import commands
+    from neuvol.core.pipeline import compress as compress_module
 
     seen = {}
 
@@ -195,6 +196,6 @@ def test_the_cli_keeps_explicit_latent_features(monkeypatch, tmp_path):
     src = tmp_path / "v_8x8x8_uint8.raw"
     src.write_bytes(bytes(range(256)) * 2)
     for extra, searched in (([], True), (["--latent-features", "16"], False)):
-        assert cli.main(["compress", str(src), "-o", str(tmp_path / "a.nvol"), "--ratio", "2", *extra]) != 0
+        assert commands.main(["compress", str(src), "-o", str(tmp_path / "a.nvol"), "--ratio", "2", *extra]) != 0
         assert seen["settings"].search_features is searched
         assert seen["settings"].network.latent_features == 16

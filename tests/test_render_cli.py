@@ -6,11 +6,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neuvol.core.asset import Asset, LatentGrid, save_asset
-from neuvol.core.cli_render import add_commands
-from neuvol.core.config import NetworkConfig
+from neuvol.core.asset.format import Asset, LatentGrid, save_asset
+from neuvol.core.cli.render import add_commands
+from neuvol.core.model.config import NetworkConfig
 from neuvol.core.errors import NeuvolError
-from neuvol.core.image_io import load_exr, load_png
+from neuvol.core.render.image_files import load_exr, load_png
 
 FUEL = Path(__file__).resolve().parents[1] / "../shared/data/volumes/fuel_64x33x32_uint8.raw"
 
@@ -96,7 +96,7 @@ def test_compare_render_tells_a_matching_render_from_a_wrong_one(tmp_path, capsy
     decode flipped along x or z, what an axis-order bug in either renderer looks like, must not.
     Measured: 34-37 dB and SSIM >= 0.987 per view, against 17-20 dB and SSIM <= 0.74 flipped."""
     from neuvol.core.cli import main
-    from neuvol.core.volume_io import read_volume, write_volume
+    from neuvol.core.volume.files import read_volume, write_volume
 
     asset = random_asset(tmp_path / "a.nvol")
     assert main(["decode", str(asset), "-o", str(tmp_path / "d.npz"), "--device", "cpu"]) == 0
@@ -119,7 +119,7 @@ def test_compare_render_tells_a_matching_render_from_a_wrong_one(tmp_path, capsy
 
 def test_device_choice_falls_back_to_the_cpu_with_a_reason(tmp_path, capsys, monkeypatch):
     """Without a usable GPU: auto renders on the CPU and says why; --device cuda is a user error."""
-    import neuvol.core.backends.driver as driver
+    import neuvol.core.backends.cuda_driver as driver
 
     monkeypatch.setattr(driver, "cuda_status", lambda: (False, "no NVIDIA driver: libcuda.so not found"))
     asset = random_asset(tmp_path / "a.nvol")
@@ -136,23 +136,23 @@ def test_device_choice_falls_back_to_the_cpu_with_a_reason(tmp_path, capsys, mon
 
 def test_the_emulated_device_is_a_device_of_the_cli(tmp_path, capsys):
     """`--device cuda-emulator` runs the CUDA kernels on the CPU: the same picture as the CPU path."""
-    from neuvol.core import cli
-    from neuvol.core.backends import emulator
+    from neuvol.core.cli import commands
+    from neuvol.core.backends import cuda_emulator
     from support.requirements import require
 
-    require(emulator.emulator_status()[0], emulator.emulator_status()[1])
+    require(cuda_emulator.emulator_status()[0], cuda_emulator.emulator_status()[1])
     asset = random_asset(tmp_path / "a.nvol")
     gpu, cpu = tmp_path / "gpu.exr", tmp_path / "cpu.exr"
     common = ["--width", "24", "--height", "16", "--tf", "fire", "--json"]
     assert run(["render", str(asset), "-o", str(gpu), "--device", "cuda-emulator", *common]) == 0
     assert json.loads(capsys.readouterr().out)["backend"] == "cuda-emulator"
     assert run(["render", str(asset), "-o", str(cpu), "--device", "cpu", *common]) == 0
-    from neuvol.core.image_metrics import psnr
+    from neuvol.core.render.image_metrics import psnr
 
     assert psnr(load_exr(cpu)[0], load_exr(gpu)[0]) >= 40
-    assert cli.main(["decode", str(asset), "-o", str(tmp_path / "d.npy"), "--device", "cuda-emulator"]) == 0
-    assert cli.main(["decode", str(asset), "-o", str(tmp_path / "c.npy"), "--device", "cpu"]) == 0
-    from neuvol.core.volume_io import read_volume
+    assert commands.main(["decode", str(asset), "-o", str(tmp_path / "d.npy"), "--device", "cuda-emulator"]) == 0
+    assert commands.main(["decode", str(asset), "-o", str(tmp_path / "c.npy"), "--device", "cpu"]) == 0
+    from neuvol.core.volume.files import read_volume
 
     d, c = read_volume(tmp_path / "d.npy").data, read_volume(tmp_path / "c.npy").data
     assert np.abs(d - c).max() <= 1e-2  # a random latent grid, rougher than a trained one (8-bit texture weights)

@@ -4,12 +4,12 @@ import math
 import numpy as np
 import pytest
 
-from neuvol.core.bricks import compute_brick_grid
-from neuvol.core.camera import Camera, orthographic_matrix
+from neuvol.core.asset.bricks import compute_brick_grid
+from neuvol.core.render.camera import Camera, orthographic_matrix
 from neuvol.core.errors import NeuvolError
-from neuvol.core.field import GridField, fd_gradient
-from neuvol.core.render import RenderSettings, render
-from neuvol.core.transfer import TransferFunction
+from neuvol.core.render.field import GridField, fd_gradient
+from neuvol.core.render.cpu_renderer import RenderSettings, render
+from neuvol.core.render.transfer import TransferFunction
 
 
 def constant_tf(alpha, rgb=(0.2, 0.6, 1.0)):
@@ -277,7 +277,7 @@ def test_bad_settings_are_user_errors():
 def test_skip_distances_match_scipys_chessboard_transform():
     from scipy.ndimage import distance_transform_cdt
 
-    from neuvol.core.render import skip_distances
+    from neuvol.core.render.cpu_renderer import skip_distances
 
     rng = np.random.default_rng(0)
     for p in (0.5, 0.9, 0.99):

@@ -12,13 +12,13 @@ import pytest
 import torch
 
 from neuvol.core.cli import main
-from neuvol.core.config import NetworkConfig
+from neuvol.core.model.config import NetworkConfig
 from neuvol.core.errors import NeuvolError
-from neuvol.core.memory import parse_size
-from neuvol.core.quality import sequence_quality
-from neuvol.core.sequence_io import read_sequence, scan_sequence
-from neuvol.core.trainer import FrameTimes, TrainSettings, train
-from neuvol.core.working_set import TrainingFrames, WorkingSet
+from neuvol.core.util.memory import parse_size
+from neuvol.core.evaluation.quality import sequence_quality
+from neuvol.core.volume.sequence import read_sequence, scan_sequence
+from neuvol.core.train.trainer import FrameTimes, TrainSettings, train
+from neuvol.core.train.working_set import TrainingFrames, WorkingSet
 from support.cli import SMOKE
 
 
@@ -61,9 +61,9 @@ def test_a_rotating_working_set_learns_every_frame_at_its_own_time():
     with every frame resident. Measured: RMSE <= 0.021 (all resident: <= 0.018); with the slot
     taken for the frame (the lookup this test guards) 0.044 at every frame, above the 0.035
     between neighbouring frames."""
-    from neuvol.core.compress import build_asset
-    from neuvol.core.evaluator import decode_normalised
-    from neuvol.core.sequence_io import VolumeSequence
+    from neuvol.core.pipeline.compress import build_asset
+    from neuvol.core.evaluation.evaluator import decode_normalised
+    from neuvol.core.volume.sequence import VolumeSequence
 
     stack = _moving_blob(8)
     times = FrameTimes(tuple(float(t) for t in range(8)), tuple(float(t) for t in range(8)))
@@ -92,7 +92,7 @@ def test_streamed_frames_are_the_frames_read_whole(shared_data):
     for i in range(len(box.frames)):
         assert np.array_equal(box.frame_data(i), whole.data[i])
 
-    class Halves:  # core/distributed.Group's share/gather, two ranks in one process
+    class Halves:  # core/train/distributed.Group's share/gather, two ranks in one process
         size = 2
 
         def __init__(self):
@@ -124,8 +124,8 @@ def plume_asset(tmp_path_factory, shared_data):
 def test_subsampled_evaluation_brackets_the_exact_one(plume_asset, shared_data):
     """The default evaluation's 95 % interval holds the PSNR of every voxel; a frame that is
     wrong (the frames in reverse order) moves it far outside."""
-    from neuvol.core.asset import load_asset
-    from neuvol.core.metrics import psnr_from_mse
+    from neuvol.core.asset.format import load_asset
+    from neuvol.core.evaluation.metrics import psnr_from_mse
 
     asset = load_asset(plume_asset)
     seq = scan_sequence(shared_data / SMOKE, frames=range(24, 36))
@@ -198,8 +198,8 @@ def test_a_large_uint8_scan_trains_in_about_its_own_size(tmp_path, n):
     (~10x the source)."""
     src = tmp_path / f"big_{n}x{n}x{n}_uint8.raw"
     _write_big_uint8(src, n)
-    base = subprocess.run([sys.executable, "-c", "import resource, torch, numba, neuvol.core.evaluator, "
-                           "neuvol.core.trainer; print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"],
+    base = subprocess.run([sys.executable, "-c", "import resource, torch, numba, neuvol.core.evaluation.evaluator, "
+                           "neuvol.core.train.trainer; print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"],
                           capture_output=True, text=True, check=True, timeout=300)
     baseline = int(base.stdout) * 1024
     r = subprocess.run([sys.executable, "-m", "neuvol.core.cli", "compress", str(src), "-o", str(tmp_path / "b.nvol"),
@@ -233,7 +233,7 @@ def test_two_processes_train_one_asset_as_well_as_one(tmp_path, shared_data):
     spread = abs(lone[0]["psnr_db"] - lone[1]["psnr_db"])
     assert abs(both["psnr_db"] - lone[0]["psnr_db"]) <= spread + 0.5, (both["psnr_db"], lone)
     assert both["epochs"] == lone[0]["epochs"] == 4
-    from neuvol.core.asset import load_asset
+    from neuvol.core.asset.format import load_asset
 
     asset = load_asset(tmp_path / "two.nvol")
     assert asset.header["training"]["processes"] == 2

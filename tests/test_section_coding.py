@@ -8,9 +8,9 @@ import zlib
 import numpy as np
 import pytest
 
-from neuvol.core import section_coding as sc
-from neuvol.core.asset import PREFIX, Asset, LatentGrid, load_asset_bytes
-from neuvol.core.config import NetworkConfig
+from neuvol.core.asset import section_coding as sc
+from neuvol.core.asset.format import PREFIX, Asset, LatentGrid, load_asset_bytes
+from neuvol.core.model.config import NetworkConfig
 from neuvol.core.errors import NeuvolError
 
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from neuvol.core.cli import main
-from neuvol.core.sequence_io import read_sequence
-from neuvol.core.volume_io import read_volume
+from neuvol.core.volume.sequence import read_sequence
+from neuvol.core.volume.files import read_volume
 from support.cli import SMOKE, run
 
 

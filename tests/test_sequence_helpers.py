@@ -6,11 +6,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neuvol.core.decode_io import box_index_to_world, write_decoded
+from neuvol.core.evaluation.to_files import box_index_to_world, write_decoded
 from neuvol.core.errors import NeuvolError
-from neuvol.core.sequence_io import (files_pattern, format_frames, parse_frames, read_sequence, scan_sequence,
+from neuvol.core.volume.sequence import (files_pattern, format_frames, parse_frames, read_sequence, scan_sequence,
                                      sibling_pattern)
-from neuvol.core.volume_io import read_volume
+from neuvol.core.volume.files import read_volume
 from support.cli import SMOKE
 
 
@@ -58,9 +58,9 @@ def test_scan_gives_the_box_read_sequence_uses(shared_data):
 
 
 def test_write_decoded_writes_every_frame_or_none(tmp_path, monkeypatch):
-    from neuvol.core import decode_io
-    from neuvol.core.asset import Asset, LatentGrid
-    from neuvol.core.config import NetworkConfig
+    from neuvol.core.evaluation import to_files
+    from neuvol.core.asset.format import Asset, LatentGrid
+    from neuvol.core.model.config import NetworkConfig
 
     cfg = NetworkConfig(channels=16, hidden_layers=1, latent_features=16, latent_res=(2, 2, 2), time_encoding="latent")
     rng = np.random.default_rng(0)
@@ -77,7 +77,7 @@ def test_write_decoded_writes_every_frame_or_none(tmp_path, monkeypatch):
     before = [p.read_bytes() for p, _ in outputs]
 
     calls = []
-    real = decode_io.write_volume
+    real = to_files.write_volume
 
     def fail_on_third(path, *args, **kwargs):
         calls.append(path)
@@ -85,7 +85,7 @@ def test_write_decoded_writes_every_frame_or_none(tmp_path, monkeypatch):
             raise NeuvolError(f"{path}: disk full")
         return real(path, *args, **kwargs)
 
-    monkeypatch.setattr(decode_io, "write_volume", fail_on_third)
+    monkeypatch.setattr(to_files, "write_volume", fail_on_third)
     with pytest.raises(NeuvolError, match=r"f_0002\.vdb: disk full") as err:
         write_decoded(asset, outputs, dims=(6, 6, 6))
     assert ".neuvol-decode" not in str(err.value)
@@ -93,12 +93,12 @@ def test_write_decoded_writes_every_frame_or_none(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == [p.name for p, _ in outputs]  # no staging left
 
 
-    monkeypatch.setattr(decode_io, "write_volume", real)
+    monkeypatch.setattr(to_files, "write_volume", real)
     (tmp_path / "taken.vdb").mkdir()
     with pytest.raises(NeuvolError, match=r"taken\.vdb: is a directory"):
         write_decoded(asset, [(tmp_path / "taken.vdb", 0.0)])
     locked = tmp_path / "locked"
     locked.mkdir()
-    monkeypatch.setattr(decode_io.tempfile, "mkdtemp", lambda **_: (_ for _ in ()).throw(PermissionError(13, "Permission denied")))
+    monkeypatch.setattr(to_files.tempfile, "mkdtemp", lambda **_: (_ for _ in ()).throw(PermissionError(13, "Permission denied")))
     with pytest.raises(NeuvolError, match=r"f\.vdb: cannot write into .*locked \(Permission denied\)"):
         write_decoded(asset, [(locked / "f.vdb", 0.0)])

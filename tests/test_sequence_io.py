@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from neuvol.core.errors import NeuvolError
-from neuvol.core.sequence_io import (find_frames, is_sequence, parse_frames, parse_pattern, place_in_box,
+from neuvol.core.volume.sequence import (find_frames, is_sequence, parse_frames, parse_pattern, place_in_box,
                                      read_sequence)
-from neuvol.core.volume_io import read_volume, write_volume
+from neuvol.core.volume.files import read_volume, write_volume
 from support.cli import SMOKE
 
 
@@ -131,7 +131,7 @@ def test_empty_frames_are_zeros_and_take_no_part_in_the_box(shared_data, tmp_pat
     an error, and so is an empty single volume."""
     import shutil
 
-    from neuvol.core.volume import Volume
+    from neuvol.core.volume.volume import Volume
 
     for n in (20, 21):
         shutil.copy(shared_data / SMOKE.replace("####", f"{n:04d}"), tmp_path / f"s_{n:04d}.vdb")

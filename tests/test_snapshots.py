@@ -1,15 +1,15 @@
-"""Training snapshots (core/snapshots.py): while training, the network so far is saved beside
+"""Training snapshots (core/train/snapshots.py): while training, the network so far is saved beside
 the output as an ordinary asset a viewer can render; it is removed once the asset is saved."""
 from __future__ import annotations
 
 import numpy as np
 
-from neuvol.core.asset import load_asset
+from neuvol.core.asset.format import load_asset
 from neuvol.core.cli import main
-from neuvol.core.compress import CompressSettings, compress
-from neuvol.core.evaluator import Evaluator
-from neuvol.core.snapshots import SnapshotWriter, snapshot_path
-from neuvol.core.volume_io import read_volume
+from neuvol.core.pipeline.compress import CompressSettings, compress
+from neuvol.core.evaluation.evaluator import Evaluator
+from neuvol.core.train.snapshots import SnapshotWriter, snapshot_path
+from neuvol.core.volume.files import read_volume
 from support.requirements import require_module
 from support.cli import FUEL
 
@@ -39,7 +39,7 @@ def test_training_saves_the_network_as_it_learns(shared_data, tmp_path):
 
 def test_the_cli_removes_its_snapshot_when_the_asset_is_saved(shared_data, tmp_path, monkeypatch, capsys):
     require_module("torch")
-    from neuvol.core import snapshots
+    from neuvol.core.train import snapshots
 
     written = []
     real_write = snapshots.SnapshotWriter.write

@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from neuvol.core.asset import load_asset_bytes
-from neuvol.core.compress import build_asset, keyframe_times, training_frames
-from neuvol.core.config import NetworkConfig
-from neuvol.core.evaluator import Evaluator, decode_normalised, time_weights
-from neuvol.core.model import FVSRN
-from neuvol.core.trainer import FrameTimes, TrainSettings, train
-from neuvol.core.volume import Volume
+from neuvol.core.asset.format import load_asset_bytes
+from neuvol.core.pipeline.compress import build_asset, keyframe_times, training_frames
+from neuvol.core.model.config import NetworkConfig
+from neuvol.core.evaluation.evaluator import Evaluator, decode_normalised, time_weights
+from neuvol.core.model.torch_fvsrn import FVSRN
+from neuvol.core.train.trainer import FrameTimes, TrainSettings, train
+from neuvol.core.volume.volume import Volume
 
 CFG = NetworkConfig(channels=16, hidden_layers=2, latent_features=16, latent_res=(4, 5, 3), time_encoding="latent")
 
@@ -135,7 +135,7 @@ def test_two_frame_sequence_midpoint_is_the_trained_midpoint():
         assert rmse(decoded, frame) < 0.25 * rmse(decoded, other)  # far nearer its own frame than the other
     mid = decode_normalised(asset, time=12.0)
     stored = _as_stored(FVSRN(cfg, 2), asset)
-    from neuvol.core.evaluator import voxel_centres
+    from neuvol.core.evaluation.evaluator import voxel_centres
 
     u = torch.from_numpy(voxel_centres((x, y, z)))
     n = len(u)

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from neuvol.core.errors import NeuvolError
-from neuvol.core.volume import Volume
-from neuvol.core import volume_io
-from neuvol.core.volume_io import import_openvdb, parse_raw_name, read_volume, write_volume
+from neuvol.core.volume.volume import Volume
+from neuvol.core.volume import files
+from neuvol.core.volume.files import import_openvdb, parse_raw_name, read_volume, write_volume
 from support.requirements import require
 
 
@@ -287,7 +287,7 @@ def test_import_openvdb_without_bpy():
     import subprocess
     import sys
 
-    code = ("import sys; from neuvol.core.volume_io import import_openvdb; m = import_openvdb(); "
+    code = ("import sys; from neuvol.core.volume.files import import_openvdb; m = import_openvdb(); "
             "assert 'bpy' not in sys.modules; print(m.LIBRARY_VERSION)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     require("no OpenVDB module" not in out.stderr, "OpenVDB")
@@ -413,7 +413,7 @@ def test_failed_write_keeps_existing_file(tmp_path, monkeypatch, request, ext):
     if ext == ".vdb":
         target_module, name = request.getfixturevalue("vdb"), "write"
     else:
-        target_module, name = volume_io, "_write_bytes" if ext == ".raw" else "_write_npy"
+        target_module, name = files, "_write_bytes" if ext == ".raw" else "_write_npy"
     path = tmp_path / f"keep{ext}"
     old = np.full((2, 2, 2), 5.0, np.float32)
     write_volume(path, old)

@@ -3,9 +3,9 @@
     python tools/build_extension.py --output-dir DIR [--platform linux-x64 ...] [--blender PATH]
     python tools/build_extension.py --output-dir DIR --no-wheels      # development zip
 
-Blender's Python has numpy but not numba, which the CPU evaluator (core/kernels_cpu.py) compiles
-with, nor OpenEXR (core/image_io.py), nor constriction (the entropy coder of asset format 2,
-core/section_coding.py), so a release zip bundles the pinned numba, llvmlite, openexr and
+Blender's Python has numpy but not numba, which the CPU evaluator (core/cpu_kernels/forward.py) compiles
+with, nor OpenEXR (core/render/image_files.py), nor constriction (the entropy coder of asset format 2,
+core/asset/section_coding.py), so a release zip bundles the pinned numba, llvmlite, openexr and
 constriction wheels (BUNDLED) for its platform:
 one zip per platform (`--split-platforms`), each carrying only its own wheels. The wheels are
 downloaded once with `pip download` into the ignored cache `.whl/` at the repo root. The committed
@@ -14,10 +14,10 @@ so the build copies the source into a staging folder and writes the manifest the
 `wheels` list. `--no-wheels` builds the single platform-free zip straight from the tree, for a
 Blender whose Python already has numba (the PyPI bpy module in our venv).
 
-Blender's builder is either `blender --command extension build` or the `blender_ext.py` script
-that the PyPI `bpy` wheel ships (the same code, run by any Python). Using it rather than our own
-zip code means the manifest's `[build]` exclusions and Blender's validation are the ones that
-apply when the extension is published.
+Blender's builder is either `blender --command extension build` or the script
+`scripts/addons_core/bl_pkg/cli/blender_ext.py` that the PyPI `bpy` wheel ships (the same code,
+run by any Python). Using it rather than our own zip code means the manifest's `[build]`
+exclusions and Blender's validation are the ones that apply when the extension is published.
 """
 from __future__ import annotations
 

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from neuvol.core.asset import FORMAT_VERSION, load_asset
+from neuvol.core.asset.format import FORMAT_VERSION, load_asset
 from neuvol.core.cli import main
-from neuvol.core.evaluator import Evaluator
-from neuvol.core.image_io import load_exr
+from neuvol.core.evaluation.evaluator import Evaluator
+from neuvol.core.render.image_files import load_exr
 
 ROOT = Path(__file__).resolve().parents[1]
 GOLDEN = ROOT / "tests" / "golden"

@@ -165,12 +165,12 @@ class _Fallback:
 
 class PointSampler(_Fallback):
     """`sample(u, time)`: normalised density in [0, 1] at u (N, 3), from the point-sampling kernel
-    or the CPU evaluator (core/evaluator.Evaluator), which agree to 1e-2 of the range."""
+    or the CPU evaluator (core/evaluation/evaluator.Evaluator), which agree to 1e-2 of the range."""
 
     sampling = True
 
     def __init__(self, asset, device: str = "auto", notify: Notify = _quiet):
-        from ..evaluator import Evaluator
+        from ..evaluation.evaluator import Evaluator
 
         self.cpu = Evaluator(asset)
         super().__init__(asset, device, notify)
@@ -189,7 +189,7 @@ class PointSampler(_Fallback):
 
 class AssetRenderer(_Fallback):
     """`render(camera, tf, settings, box_to_world, time)` of an asset: the fused ray-marching
-    kernel or core/render.render over an AssetField (docs/rendering.md defines both)."""
+    kernel or core/render/cpu_renderer.render over an AssetField (docs/rendering.md defines both)."""
 
     what = "rendering"
 
@@ -201,20 +201,20 @@ class AssetRenderer(_Fallback):
         return backend.renderer(self.asset)
 
     def field(self, time: float | None):
-        from ..evaluator import AssetField
+        from ..evaluation.evaluator import AssetField
 
         if self._field is None or self._field.time != time:
             self._field = AssetField(self.asset, time)
         return self._field
 
     def render(self, camera, tf, settings=None, box_to_world=None, time: float | None = None, progress=None):
-        """RenderResult; `progress` (CPU only: the GPU frame is one launch) as in core/render.render."""
+        """RenderResult; `progress` (CPU only: the GPU frame is one launch) as in core/render/cpu_renderer.render."""
         with self.lock:
             if self.gpu is not None:
                 out = self._try_gpu(lambda g: g.render(camera, tf, settings, box_to_world, time))
                 if out is not None:
                     return out
-            from ..render import render
+            from ..render.cpu_renderer import render
 
             box = np.eye(4) if box_to_world is None else box_to_world
             return render(self.field(time), camera, tf, settings, box, progress)
@@ -229,14 +229,14 @@ class AssetRenderer(_Fallback):
 
 
 def _on(device_factory):
-    """Sampler and renderer factories of the GPU front-ends (core/backends/gpu.py) on a device."""
+    """Sampler and renderer factories of the GPU front-ends (core/backends/cuda_frontend.py) on a device."""
     def sampler(asset):
-        from .gpu import GpuEvaluator
+        from .cuda_frontend import GpuEvaluator
 
         return GpuEvaluator(asset, device_factory())
 
     def renderer(asset):
-        from .gpu import GpuRenderer
+        from .cuda_frontend import GpuRenderer
 
         return GpuRenderer(asset, device_factory())
 
@@ -244,25 +244,25 @@ def _on(device_factory):
 
 
 def _cuda_status():
-    from .driver import cuda_status
+    from .cuda_driver import cuda_status
 
     return cuda_status()
 
 
 def _cuda_device():
-    from .driver import shared_device
+    from .cuda_driver import shared_device
 
     return shared_device()
 
 
 def _emulator_status():
-    from .emulator import emulator_status
+    from .cuda_emulator import emulator_status
 
     return emulator_status()
 
 
 def _emulator_device():
-    from .emulator import shared_device
+    from .cuda_emulator import shared_device
 
     return shared_device()
 

@@ -1,6 +1,6 @@
 """What the GLSL ray marcher (glsl/) needs from an asset and a frame, as plain data: the shader
 variant of a network shape, its source with the shape's defines, and the std140 bytes of its
-uniform buffers and the texels of its textures. bpy-free; addon/gpu_render.py hands these to
+uniform buffers and the texels of its textures. bpy-free; addon/render/glsl_backend.py hands these to
 Blender's `gpu` module, which runs them on any vendor's GPU (OpenGL, Metal, Vulkan).
 
 Like the CUDA variants, every shape is a compile-time constant, so the loops have constant
@@ -11,14 +11,13 @@ quadruples stacked along z (two textures bind a keyframe pair, whatever F is).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from ..config import ACTIVATIONS, NetworkConfig
 from ..errors import BackendError
+from ..model.config import ACTIVATIONS, NetworkConfig
+from ..paths import GLSL_DIR
 
-GLSL_DIR = Path(__file__).resolve().parents[2] / "glsl"
 UBO_BYTES = 16384  # GL_MAX_UNIFORM_BLOCK_SIZE's guaranteed minimum
 WEIGHT_ROW = 4096  # vec4 texels per row of the weight texture
 NO_DEPTH = 1e30    # what the shader writes for "never reached the depth threshold"
@@ -181,9 +180,9 @@ def with_tile(frame: bytes, x0: int, y0: int) -> bytes:
 
 
 def frame_ubo(v: GlslVariant, asset, camera, tf, settings, box, time: float | None, skip) -> bytes:
-    """The FrameData uniform buffer of one frame (the same inputs core/render.render takes)."""
-    from ..evaluator import time_weights
-    from ..transfer import lookup
+    """The FrameData uniform buffer of one frame (the same inputs core/render/cpu_renderer.render takes)."""
+    from ..evaluation.evaluator import time_weights
+    from ..render.transfer import lookup
 
     a, b, wb, tn = time_weights(asset, time)
     inv_box = np.linalg.inv(box)

@@ -19,10 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..atomic import atomic_write_bytes
 from ..errors import BackendUnavailable, KernelCompileError, NeuvolError
-from .abi import params_struct
-from .kernels import CUDA_DIR, ENTRY, SOURCE, KernelVariant, SmemLayout
+from ..paths import CUDA_DIR
+from ..util.atomic import atomic_write_bytes
+from .cuda_abi import params_struct
+from .cuda_variants import ENTRY, SOURCE, KernelVariant, SmemLayout
 
 
 @dataclass

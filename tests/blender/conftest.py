@@ -103,9 +103,9 @@ def fuel_asset(tmp_path_factory) -> Path:
     require_module("torch")
     import numpy as np
 
-    from neuvol.core.asset import save_asset
-    from neuvol.core.compress import CompressSettings, compress
-    from neuvol.core.volume import Volume
+    from neuvol.core.asset.format import save_asset
+    from neuvol.core.pipeline.compress import CompressSettings, compress
+    from neuvol.core.volume.volume import Volume
 
     raw = data_file("fuel_64x33x32_uint8.raw")
     data = np.fromfile(raw, dtype=np.uint8).reshape(32, 33, 64)

@@ -64,7 +64,7 @@ def main():
     trained = sorted(set(frames[::args.train_every]) | set(keys))
     sequence = {"frames": len(frames), "keyframes": keys} if args.frames else {}
     done_epochs = 0
-    for phase in ("load", "train"):  # as core/trainer.Phase reaches --progress jsonl
+    for phase in ("load", "train"):  # as core/train/trainer.Phase reaches --progress jsonl
         print(json.dumps({"event": "phase", "phase": phase, "detail": ""}), flush=True)
     for epoch in range(1, args.epochs + 1):
         if stop:

@@ -28,7 +28,7 @@ def addon_module(name):
 
 def fake_training(obj, tmp_path, *extra):
     """A background training job for `obj` driven by the stand-in CLI (milliseconds per epoch)."""
-    training, ops_compress = addon_module("training"), addon_module("ops_compress")
+    training, ops_compress = addon_module("jobs.training_process"), addon_module("operators.compress")
     args = training.compress_args("vol.raw", str(tmp_path / f"{obj.name}.nvol"), 50, 5, "cpu")
     work = training.TrainingJob([sys.executable, str(FAKE_CLI), *args, *extra])
     return addon_module("jobs").start(ops_compress.track(obj, work))
@@ -182,7 +182,7 @@ def _camera(context, size=(40, 30)):
 
 
 def test_a_reopened_file_keeps_its_render_image_and_renders_the_volume(blank, fuel_asset, tmp_path):
-    from neuvol.core.image_io import load_exr
+    from neuvol.core.render.image_files import load_exr
 
     assert bpy.ops.neuvol.import_volume(filepath=str(fuel_asset)) == {"FINISHED"}
     blank.active_object.neuvol.density_scale = 3.0
@@ -211,7 +211,7 @@ def test_a_reopened_file_keeps_its_render_image_and_renders_the_volume(blank, fu
 
 
 def test_save_as_and_save_copy_keep_the_files_found(blank, fuel_asset, tmp_path):
-    storage = addon_module("storage")
+    storage = addon_module("scene.storage")
     first = tmp_path / "a" / "scene.blend"
     first.parent.mkdir()
     shutil.copy(fuel_asset, first.parent / "fuel.nvol")
@@ -237,7 +237,7 @@ def test_save_as_and_save_copy_keep_the_files_found(blank, fuel_asset, tmp_path)
 
 
 def test_append_and_link_resolve_against_their_library(blank, fuel_asset, tmp_path):
-    storage = addon_module("storage")
+    storage = addon_module("scene.storage")
     library = tmp_path / "assets" / "lib.blend"
     library.parent.mkdir()
     shutil.copy(fuel_asset, library.parent / "fuel.nvol")
@@ -268,7 +268,7 @@ def test_append_and_link_resolve_against_their_library(blank, fuel_asset, tmp_pa
 
 
 def test_missing_files_are_reported_and_found(blank, fuel_asset, tmp_path):
-    storage = addon_module("storage")
+    storage = addon_module("scene.storage")
     assert bpy.ops.neuvol.import_volume(filepath=str(fuel_asset)) == {"FINISHED"}
     obj = blank.active_object
     obj.neuvol.asset_path = str(tmp_path / "old" / "fuel.nvol")
@@ -311,12 +311,8 @@ def test_unsaved_files_keep_their_caches_apart(blank):
 def test_every_property_has_a_tooltip(addon):
     props = addon_module("properties")
     structs = {cls.__name__: cls.bl_rna for cls in (*props.CLASSES, addon_module("preferences").NeuvolPreferences)}
-    for module in ("ops_compress", "ops_decode", "ops_import", "ops_render", "ops_files", "jobs", "tf_presets",
-                   "preferences"):
-        for cls in addon_module(module).CLASSES:
-            if issubclass(cls, bpy.types.Operator):
-                group, name = cls.bl_idname.split(".")
-                structs[cls.bl_idname] = getattr(getattr(bpy.ops, group), name).get_rna_type()
+    for name in dir(bpy.ops.neuvol):  # every operator the extension registered
+        structs[f"neuvol.{name}"] = getattr(bpy.ops.neuvol, name).get_rna_type()
     missing = [f"{owner}.{prop.identifier}" for owner, rna in structs.items() for prop in rna.properties
                if prop.identifier not in {"rna_type", "bl_idname", "name"} and not prop.is_hidden
                and not prop.description.strip()]
@@ -328,9 +324,9 @@ def test_every_property_has_a_tooltip(addon):
 
 
 def test_transfer_function_presets(blank, tmp_path, monkeypatch):
-    from neuvol.core.transfer import load_tf, resolve_tf
+    from neuvol.core.render.transfer import load_tf, resolve_tf
 
-    presets = addon_module("tf_presets")
+    presets = addon_module("operators.tf_presets")
     monkeypatch.setattr(presets, "user_folder", lambda create=False: tmp_path / "presets")
     obj = imported(blank)
     assert set(presets.presets()) >= {"bone", "fire", "smoke", "grayscale"}
@@ -352,7 +348,7 @@ def test_transfer_function_presets(blank, tmp_path, monkeypatch):
 
 
 def test_a_failed_or_copy_save_leaves_the_open_files_paths_alone(blank, fuel_asset, tmp_path):
-    storage = addon_module("storage")
+    storage = addon_module("scene.storage")
     assert bpy.ops.neuvol.import_volume(filepath=str(fuel_asset)) == {"FINISHED"}
     obj = blank.active_object
     unsaved = storage.cache_dir("assets") / "fuel.nvol"
@@ -374,7 +370,7 @@ def test_a_failed_or_copy_save_leaves_the_open_files_paths_alone(blank, fuel_ass
 
 
 def test_a_failing_finish_does_not_stop_the_other_jobs(blank, tmp_path):
-    jobs, background = addon_module("jobs"), addon_module("background")
+    jobs, background = addon_module("jobs"), addon_module("jobs.worker")
     broken = jobs.start(jobs.Job("Rendering", "broken", background.WorkerJob(lambda job: 1),
                                  finish=lambda job, obj: 1 / 0))
     slow = jobs.start(jobs.Job("Rendering", "slow", background.WorkerJob(lambda job: time.sleep(0.3) or 2),
@@ -387,7 +383,7 @@ def test_a_failing_finish_does_not_stop_the_other_jobs(blank, tmp_path):
 
 def test_a_large_preset_fits_a_ramp_and_a_deleted_decode_comes_back(blank, fuel_asset, tmp_path, monkeypatch):
     require_openvdb()
-    presets = addon_module("tf_presets")
+    presets = addon_module("operators.tf_presets")
     assert bpy.ops.neuvol.import_volume(filepath=str(fuel_asset)) == {"FINISHED"}
     obj = blank.active_object
     x = np.linspace(0, 1, 100)
@@ -403,7 +399,7 @@ def test_a_large_preset_fits_a_ramp_and_a_deleted_decode_comes_back(blank, fuel_
 def test_the_viewport_shows_the_training_snapshot_until_the_asset_is_saved(blank, tmp_path, fuel_asset):
     """While an object trains, what the viewport draws is the training's latest snapshot
     (NAME.training.nvol beside the asset); once training saved the asset, the asset."""
-    storage, training, jobs = addon_module("storage"), addon_module("training"), addon_module("jobs")
+    storage, training, jobs = addon_module("scene.storage"), addon_module("jobs.training_process"), addon_module("jobs")
     obj = imported(blank)
     out = tmp_path / "fuel.nvol"
     obj.neuvol.asset_path = str(out)
@@ -411,7 +407,7 @@ def test_the_viewport_shows_the_training_snapshot_until_the_asset_is_saved(blank
     args = training.compress_args("vol.raw", str(out), 50, 5, "cpu")
     work = training.TrainingJob([sys.executable, str(FAKE_CLI), *args, "--epochs", "100000", "--delay", "0.01",
                                  "--snapshot-from", str(fuel_asset)])
-    job = jobs.start(addon_module("ops_compress").track(obj, work))
+    job = jobs.start(addon_module("operators.compress").track(obj, work))
     snapshot = tmp_path / "fuel.training.nvol"
     deadline = time.monotonic() + 30
     while not snapshot.exists() and time.monotonic() < deadline:
@@ -420,7 +416,7 @@ def test_the_viewport_shows_the_training_snapshot_until_the_asset_is_saved(blank
     assert storage.has_preview(obj) and not storage.has_asset(obj)
     assert storage.preview_version(obj)[:2] == ("snapshot", str(snapshot))
     assert storage.preview_asset(obj).dims == (64, 33, 32)
-    overlay = addon_module("overlay")
+    overlay = addon_module("render.viewport")
     during = overlay.view_key(*overlay_view(), obj)
     jobs.cancel(job)
     finish(job)

@@ -27,13 +27,13 @@ PROBE = textwrap.dedent("""
 
     sys.meta_path.insert(0, Refuse())
     import numpy as np
-    from neuvol.core.asset import load_asset
-    from neuvol.core.camera import Camera
-    from neuvol.core.evaluator import AssetField, decode_normalised
-    from neuvol.core.render import RenderSettings, render
-    from neuvol.core.transfer import TransferFunction
-    from neuvol.core.volume import Volume
-    from neuvol.core.volume_io import write_volume
+    from neuvol.core.asset.format import load_asset
+    from neuvol.core.render.camera import Camera
+    from neuvol.core.evaluation.evaluator import AssetField, decode_normalised
+    from neuvol.core.render.cpu_renderer import RenderSettings, render
+    from neuvol.core.render.transfer import TransferFunction
+    from neuvol.core.volume.volume import Volume
+    from neuvol.core.volume.files import write_volume
 
     asset = load_asset(sys.argv[1])
     field = AssetField(asset)

@@ -50,9 +50,9 @@ def smoke_dir(tmp_path_factory) -> Path:
 def plume_asset(smoke_dir, tmp_path_factory) -> Path:
     """A sequence asset of frames 1-5 (keyframes 1, 3, 5), one epoch through core's API."""
     require_module("torch")
-    from neuvol.core.asset import save_asset
-    from neuvol.core.compress import CompressSettings, compress_sequence
-    from neuvol.core.sequence_io import read_sequence
+    from neuvol.core.asset.format import save_asset
+    from neuvol.core.pipeline.compress import CompressSettings, compress_sequence
+    from neuvol.core.volume.sequence import read_sequence
 
     seq = read_sequence(smoke_dir / "smoke_####.vdb")
     result = compress_sequence(seq, CompressSettings(epochs=1, keyframe_every=2, threads=2))
@@ -68,7 +68,7 @@ def native_frame(volume_object) -> int | None:
 
 
 def test_pattern_import_records_the_sequence_and_its_original_plays_alike(blank, smoke_dir):
-    from neuvol.core.sequence_io import scan_sequence
+    from neuvol.core.volume.sequence import scan_sequence
 
     assert bpy.ops.neuvol.import_volume(filepath=str(smoke_dir / "smoke_####.vdb"), frames="2-4") == {"FINISHED"}
     obj = blank.active_object
@@ -77,9 +77,9 @@ def test_pattern_import_records_the_sequence_and_its_original_plays_alike(blank,
     assert Path(s.source_path) == smoke_dir / "smoke_####.vdb"
     assert (s.source_frames, s.source_frame_count, s.source_grid) == ("2-4", 3, "density")
     assert tuple(s.source_dims) == box.dims and s.original_bytes == box.nbytes  # every frame's bytes
-    np.testing.assert_allclose(addon_module("placement").box_to_world(obj.matrix_world), box.normalised_to_world(),
+    np.testing.assert_allclose(addon_module("scene.placement").box_to_world(obj.matrix_world), box.normalised_to_world(),
                                atol=1e-6)
-    assert obj[addon_module("frames").OFFSET_KEY] == 1.0  # scene frame 1 shows frame 2, as Blender's import does
+    assert obj[addon_module("render.frame_sync").OFFSET_KEY] == 1.0  # scene frame 1 shows frame 2, as Blender's import does
     original = s.original
     assert original.data.is_sequence and original.data.sequence_mode == "EXTEND"
     for f in range(-1, 7):
@@ -112,7 +112,7 @@ def test_a_numbered_file_brings_its_siblings_and_a_selection_its_files(blank, sm
 
 
 def test_native_sequence_volume_and_neural_object_show_the_same_frame(blank, smoke_dir, plume_asset):
-    frames = addon_module("frames")
+    frames = addon_module("render.frame_sync")
     volume = bpy.data.volumes.new("plume")
     volume.filepath = str(smoke_dir / "smoke_0001.vdb")
     volume.is_sequence = True
@@ -159,7 +159,7 @@ def fluid_domain(context, cache: Path):
 
 
 def test_fluid_cache_imports_its_density_frames_in_the_domains_cells(blank, tmp_path):
-    from neuvol.core.sequence_io import scan_sequence
+    from neuvol.core.volume.sequence import scan_sequence
 
     cache = tmp_path / "cache_fluid"
     domain = fluid_domain(blank, cache)
@@ -175,7 +175,7 @@ def test_fluid_cache_imports_its_density_frames_in_the_domains_cells(blank, tmp_
     pattern = cache / "data" / "fluid_data_####.vdb"
     assert Path(s.source_path) == pattern and s.source_grid == "density"
     assert (s.source_frames, s.source_frame_count) == ("1-3", 3)  # the domain's cache range
-    assert obj[addon_module("frames").OFFSET_KEY] == -2.0 and s.original == domain
+    assert obj[addon_module("render.frame_sync").OFFSET_KEY] == -2.0 and s.original == domain
 
     # Cached cell (i, j, k) is the domain's cell: 32 x 32 x 64 cells over the cube [-1, 1]^3.
     box = scan_sequence(pattern, frames=[1, 2, 3])
@@ -184,7 +184,7 @@ def test_fluid_cache_imports_its_density_frames_in_the_domains_cells(blank, tmp_
     lo = -1.0 + first_cell * cell  # the first voxel's centre is p0 + (first_cell + 0.5) * cell
     hi = lo + np.array(box.dims) * cell
     world = np.array(domain.matrix_world)
-    got = addon_module("placement").box_to_world(obj.matrix_world) @ np.array([[0, 0, 0, 1], [1, 1, 1, 1.0]]).T
+    got = addon_module("scene.placement").box_to_world(obj.matrix_world) @ np.array([[0, 0, 0, 1], [1, 1, 1, 1.0]]).T
     np.testing.assert_allclose(got, world @ np.array([[*lo, 1], [*hi, 1]]).T, atol=1e-5)
 
     assert bpy.ops.neuvol.import_volume(filepath=str(cache) + "/") == {"FINISHED"}  # the folder alone
@@ -194,8 +194,8 @@ def test_fluid_cache_imports_its_density_frames_in_the_domains_cells(blank, tmp_
 
 def test_sequence_training_arguments_and_progress(blank, smoke_dir, tmp_path):
     NeuvolError = sys.modules[f"{MODULE}.core.errors"].NeuvolError  # the installed extension's own class
-    ops_compress = addon_module("ops_compress")
-    training = addon_module("training")
+    ops_compress = addon_module("operators.compress")
+    training = addon_module("jobs.training_process")
     assert bpy.ops.neuvol.import_volume(filepath=str(smoke_dir / "smoke_0002.vdb")) == {"FINISHED"}
     obj = blank.active_object
     s = obj.neuvol
@@ -210,7 +210,7 @@ def test_sequence_training_arguments_and_progress(blank, smoke_dir, tmp_path):
                     "--keyframe-every", "2", "--train-every", "2"]
     assert not any(folder.iterdir())  # written on the job's worker thread, not here
     source.write_handover()
-    read_sequence = sys.modules[f"{MODULE}.core.sequence_io"].read_sequence
+    read_sequence = sys.modules[f"{MODULE}.core.volume.sequence"].read_sequence
     handed, original = read_sequence(args[1], frames=[1, 2, 3, 4, 5]), read_sequence(str(smoke_dir / "smoke_####.vdb"))
     assert np.array_equal(handed.data, original.data) and handed.dims == original.dims
     np.testing.assert_array_equal(handed.index_to_world, original.index_to_world)
@@ -229,10 +229,10 @@ def test_sequence_training_arguments_and_progress(blank, smoke_dir, tmp_path):
 
 def test_compress_then_decode_to_a_native_sequence_in_step(blank, smoke_dir, tmp_path):
     require_module("torch")
-    from neuvol.core.volume_io import read_volume
+    from neuvol.core.volume.files import read_volume
 
-    frames = addon_module("frames")
-    storage = addon_module("storage")
+    frames = addon_module("render.frame_sync")
+    storage = addon_module("scene.storage")
     assert bpy.ops.neuvol.import_volume(filepath=str(smoke_dir / "smoke_####.vdb"), frames="1-3") == {"FINISHED"}
     obj = blank.active_object
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "scene.blend"))
@@ -258,11 +258,11 @@ def test_compress_then_decode_to_a_native_sequence_in_step(blank, smoke_dir, tmp
         blank.scene.frame_set(f)
         assert native_frame(decoded) == frames.object_time(obj)
     # editing the offset re-times the decoded sequence and restarts the preview
-    key_before = addon_module("overlay").view_key(types.SimpleNamespace(width=4, height=4), _Region3D(), obj)
+    key_before = addon_module("render.viewport").view_key(types.SimpleNamespace(width=4, height=4), _Region3D(), obj)
     obj[frames.OFFSET_KEY] = -1.0
     obj.update_tag()  # what editing the field in the panel does
     blank.view_layer.update()
-    assert addon_module("overlay").view_key(types.SimpleNamespace(width=4, height=4), _Region3D(), obj) != key_before
+    assert addon_module("render.viewport").view_key(types.SimpleNamespace(width=4, height=4), _Region3D(), obj) != key_before
     for f in range(-2, 7):
         blank.scene.frame_set(f)
         assert native_frame(decoded) == frames.object_time(obj)

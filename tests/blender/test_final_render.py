@@ -1,5 +1,5 @@
-"""Neural volumes in Blender's own renders (addon/final_render.py, compositing.py,
-native_frames.py): every frame of an animation, stills from a fresh process as a farm node runs
+"""Neural volumes in Blender's own renders (addon/render/final.py, addon/render/compositing.py,
+addon/render/native_volume.py): every frame of an animation, stills from a fresh process as a farm node runs
 them, meshes in front and behind, border and crop, the view layer rule, the compositor left as
 it was, and the just-in-time native volume against Beer-Lambert.
 """
@@ -30,9 +30,9 @@ def addon_module(name):
 def plume(tmp_path_factory) -> Path:
     """A sequence asset of the real smoke plume's frames 19 and 29 (both keyframes)."""
     require_module("torch")
-    from neuvol.core.asset import save_asset
-    from neuvol.core.compress import CompressSettings, compress_sequence
-    from neuvol.core.sequence_io import read_sequence
+    from neuvol.core.asset.format import save_asset
+    from neuvol.core.pipeline.compress import CompressSettings, compress_sequence
+    from neuvol.core.volume.sequence import read_sequence
 
     pattern = data_file("fuel_64x33x32_uint8.raw").parents[1] / "sequences" / "smoke_plume" / "raw"
     seq = read_sequence(pattern / "smoke_####_64x96x64_float32.raw", frames=[19, 29])
@@ -85,12 +85,12 @@ def cli_render(tmp_path, asset_path, obj, cam, frame, tag) -> np.ndarray:
     camera_file.write_text(json.dumps({"view_matrix": [list(r) for r in view],
                                        "projection_matrix": [list(r) for r in proj]}))
     tf_file = tmp_path / f"tf_{tag}.json"
-    core_module("transfer").save_tf(tf_file, addon_module("look").transfer_function(obj))
+    core_module("render.transfer").save_tf(tf_file, addon_module("render.inputs").transfer_function(obj))
     out = tmp_path / f"cli_{tag}.exr"
     args = ["render", str(asset_path), "-o", str(out), "--camera", str(camera_file), "--width", str(W),
             "--height", str(H), "--tf", str(tf_file), "--time", str(float(frame)), "--device", "cpu"]
-    assert core_module("cli").main(args) == 0
-    return core_module("image_io").load_exr(out)[0]
+    assert core_module("cli.commands").main(args) == 0
+    return core_module("render.image_files").load_exr(out)[0]
 
 
 def volume_psnr(neural, test, reference=None) -> float:
@@ -99,11 +99,11 @@ def volume_psnr(neural, test, reference=None) -> float:
     reference = neural if reference is None else reference
     mask = neural[..., 3] > 1e-3
     assert mask.mean() > 0.05, "the view must show the volume"
-    return core_module("image_metrics").psnr(reference[mask][None], test[mask][None])
+    return core_module("render.image_metrics").psnr(reference[mask][None], test[mask][None])
 
 
 def rendered(path) -> np.ndarray:
-    return core_module("image_io").load_exr(path)[0]
+    return core_module("render.image_files").load_exr(path)[0]
 
 
 def test_an_animation_shows_every_frame_of_the_sequence(blank, plume, tmp_path):
@@ -125,12 +125,12 @@ def test_an_animation_shows_every_frame_of_the_sequence(blank, plume, tmp_path):
         np.testing.assert_allclose(got[empty], np.broadcast_to([*back, 1.0], got[empty].shape), atol=2e-3)
     assert np.abs(frames[19] - frames[24]).max() > 0.05 and np.abs(frames[24] - frames[29]).max() > 0.05
     # Afterwards the scene is as it was: no compositor of ours, no Z pass, no images left.
-    compositing = addon_module("compositing")
+    compositing = addon_module("render.compositing")
     tree, _ = compositing.compositor_tree(scene, create=False)
     assert tree is None or not any(n.name.startswith(compositing.PREFIX) for n in tree.nodes)
     assert not scene.view_layers[0].use_pass_z
     assert not any(i.name.startswith(compositing.PREFIX) for i in bpy.data.images)
-    assert not any(key[0] == "final" for key in addon_module("renderers")._renderers)  # memory freed
+    assert not any(key[0] == "final" for key in addon_module("render.renderer_cache")._renderers)  # memory freed
 
 
 @pytest.mark.parametrize("engine", ["CYCLES", "EEVEE"])
@@ -241,7 +241,7 @@ def test_border_and_crop_render_their_part(blank, fuel_asset, tmp_path):
 
 def test_only_what_the_view_layer_renders_is_composited(blank, fuel_asset, tmp_path):
     obj, scene = fuel_in_front_of_a_camera(blank, fuel_asset)
-    final_render = addon_module("final_render")
+    final_render = addon_module("render.final")
     layer = scene.view_layers[0]
     assert final_render.renders_in(obj, layer)
 
@@ -269,9 +269,9 @@ def test_only_what_the_view_layer_renders_is_composited(blank, fuel_asset, tmp_p
 def uniform_asset(tmp_path) -> Path:
     """A 24^3 box of density 1 inside a one-voxel border of 0 (so the normalised range is 0..1)."""
     require_module("torch")
-    from neuvol.core.asset import save_asset
-    from neuvol.core.compress import CompressSettings, compress
-    from neuvol.core.volume import Volume
+    from neuvol.core.asset.format import save_asset
+    from neuvol.core.pipeline.compress import CompressSettings, compress
+    from neuvol.core.volume.volume import Volume
 
     data = np.zeros((24, 24, 24), np.float32)
     data[1:-1, 1:-1, 1:-1] = 1.0
@@ -311,19 +311,19 @@ def test_native_volumes_are_decoded_per_frame_and_match_beer_lambert(blank, tmp_
     # Beer-Lambert through the decoded grid along z, in asset voxels (the file is what Cycles reads).
     path = Path(bpy.path.abspath(decoded.data.filepath))
     assert path.parent.name == "native" and path.parent.parent.name == "neuvol_cache"
-    grid = core_module("volume_io").read_volume(str(path))
+    grid = core_module("volume.files").read_volume(str(path))
     column = grid.data[:, 6:18, 6:18].astype(np.float64)  # (z, y, x): the centre half, as the pixels
     depth = density * column.sum(axis=0) * (24 / grid.dims[2])
     want = float((1.0 - np.exp(-depth)).mean())
     assert abs(alpha - want) <= 0.05, (alpha, want)
     # The same frame again reuses the file; the cache stays under its bound.
     stamp = path.stat().st_mtime_ns
-    assert addon_module("native_frames").show_frames(scene, render=False) == 1
+    assert addon_module("render.native_volume").show_frames(scene, render=False) == 1
     assert path.stat().st_mtime_ns >= stamp and len(list(path.parent.glob("*.vdb"))) == 1
 
 
 def test_the_native_cache_keeps_under_its_bound(tmp_path):
-    trim = addon_module("native_frames").trim
+    trim = addon_module("render.native_volume").trim
     import os
     import time
 
@@ -343,7 +343,7 @@ def test_object_motion_and_frame_offset_are_honoured(blank, plume, tmp_path):
     scene = blank.scene
     scene.render.film_transparent = True
     cam.animation_data_clear()
-    obj[addon_module("frames").OFFSET_KEY] = 10.0
+    obj[addon_module("render.frame_sync").OFFSET_KEY] = 10.0
     start = obj.location.copy()
     for frame, dx in ((9, 0.0), (19, 0.4 * max(obj.scale))):
         obj.location = start + type(start)((dx, 0.0, 0.0))
@@ -351,13 +351,13 @@ def test_object_motion_and_frame_offset_are_honoured(blank, plume, tmp_path):
     scene.frame_start, scene.frame_end, scene.frame_step = 9, 19, 10
     scene.render.filepath = str(tmp_path / "moving_####")
     assert bpy.ops.render.render(animation=True) == {"FINISHED"}
-    look, render, evaluator = addon_module("look"), core_module("render"), core_module("evaluator")
-    asset = addon_module("storage").load_object_asset(obj)
+    look, render, evaluator = addon_module("render.inputs"), core_module("render.cpu_renderer"), core_module("evaluation.evaluator")
+    asset = addon_module("scene.storage").load_object_asset(obj)
     images = []
     for frame in (9, 19):
         scene.frame_set(frame)
         camera = look.scene_camera(scene, bpy.context.evaluated_depsgraph_get())
-        time = addon_module("frames").object_time(obj, scene)
+        time = addon_module("render.frame_sync").object_time(obj, scene)
         assert time == frame + 10
         want = render.render(evaluator.AssetField(asset, time), camera, look.transfer_function(obj),
                              look.render_settings(obj), look.object_box(obj)).rgba

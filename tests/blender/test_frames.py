@@ -17,9 +17,9 @@ pytestmark = pytest.mark.blender
 def moving_blob(tmp_path_factory):
     """Two frames (source frames 10 and 14) of a blob moving along x, a few seconds of training."""
     require_module("torch")
-    from neuvol.core.asset import save_asset
-    from neuvol.core.compress import CompressSettings, compress_sequence
-    from neuvol.core.sequence_io import VolumeSequence
+    from neuvol.core.asset.format import save_asset
+    from neuvol.core.pipeline.compress import CompressSettings, compress_sequence
+    from neuvol.core.volume.sequence import VolumeSequence
 
     n = 16
     g = (np.arange(n) + 0.5) / n
@@ -34,8 +34,8 @@ def moving_blob(tmp_path_factory):
 
 
 def test_scene_frame_picks_the_source_frame_and_restarts_the_preview(blank, moving_blob):
-    frames = sys.modules[f"{MODULE}.addon.frames"]
-    overlay = sys.modules[f"{MODULE}.addon.overlay"]
+    frames = sys.modules[f"{MODULE}.addon.render.frame_sync"]
+    overlay = sys.modules[f"{MODULE}.addon.render.viewport"]
     assert bpy.ops.neuvol.import_volume(filepath=str(moving_blob)) == {"FINISHED"}
     obj = bpy.context.active_object
     scene = blank.scene
@@ -51,13 +51,13 @@ def test_scene_frame_picks_the_source_frame_and_restarts_the_preview(blank, movi
 
 
 def test_renders_at_two_frames_differ(blank, moving_blob):
-    from neuvol.core.camera import Camera
-    from neuvol.core.evaluator import AssetField
-    from neuvol.core.render import RenderSettings, render
-    from neuvol.core.transfer import resolve_tf
+    from neuvol.core.render.camera import Camera
+    from neuvol.core.evaluation.evaluator import AssetField
+    from neuvol.core.render.cpu_renderer import RenderSettings, render
+    from neuvol.core.render.transfer import resolve_tf
 
-    frames = sys.modules[f"{MODULE}.addon.frames"]
-    storage = sys.modules[f"{MODULE}.addon.storage"]
+    frames = sys.modules[f"{MODULE}.addon.render.frame_sync"]
+    storage = sys.modules[f"{MODULE}.addon.scene.storage"]
     assert bpy.ops.neuvol.import_volume(filepath=str(moving_blob)) == {"FINISHED"}
     obj = bpy.context.active_object
     asset = storage.load_object_asset(obj)

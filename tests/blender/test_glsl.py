@@ -1,4 +1,4 @@
-"""The GLSL ray marcher (glsl/, addon/gpu_render.py) on Blender's GPU module, headless on Mesa's
+"""The GLSL ray marcher (glsl/, addon/render/glsl_backend.py) on Blender's GPU module, headless on Mesa's
 software OpenGL, against the CPU renderer on real trained assets: DVR and iso, shading, empty-
 space skipping on and off, perspective and orthographic views, a sequence between keyframes,
 every activation, weights in a uniform buffer and in a texture; the overlay's drawing of a
@@ -34,48 +34,48 @@ def trained(channels=32, layers=3, activation="snakealt"):
     require_module("torch")
     key = (channels, layers, activation)
     if key not in _ASSETS:
-        from neuvol.core.compress import CompressSettings, compress
-        from neuvol.core.config import NetworkConfig
-        from neuvol.core.volume_io import read_volume
+        from neuvol.core.pipeline.compress import CompressSettings, compress
+        from neuvol.core.model.config import NetworkConfig
+        from neuvol.core.volume.files import read_volume
 
         volume = read_volume(data_file("fuel_64x33x32_uint8.raw"))
         net = NetworkConfig(channels=channels, hidden_layers=layers, activation=activation)
         budget = 40_000 if channels * layers <= 128 else 120_000
         result = compress(volume, CompressSettings(max_bytes=budget, network=net, epochs=8, threads=2, seed=1))
-        _ASSETS[key] = core_module("asset").load_asset_bytes(result.asset.to_bytes())
+        _ASSETS[key] = core_module("asset.format").load_asset_bytes(result.asset.to_bytes())
     return _ASSETS[key]
 
 
 @pytest.fixture(scope="module")
 def plume():
     require_module("torch")
-    from neuvol.core.compress import CompressSettings, compress_sequence
-    from neuvol.core.sequence_io import read_sequence
+    from neuvol.core.pipeline.compress import CompressSettings, compress_sequence
+    from neuvol.core.volume.sequence import read_sequence
 
     pattern = data_file("fuel_64x33x32_uint8.raw").parents[1] / "sequences" / "smoke_plume" / "raw"
     seq = read_sequence(pattern / "smoke_####_64x96x64_float32.raw", frames=[19, 29])
     asset = compress_sequence(seq, CompressSettings(ratio=20, epochs=6, threads=2, keyframe_every=1, seed=1)).asset
-    return core_module("asset").load_asset_bytes(asset.to_bytes())
+    return core_module("asset.format").load_asset_bytes(asset.to_bytes())
 
 
 def camera(asset, width=64, height=48, orthographic=False):
-    cli_render = core_module("cli_render")
+    cli_render = core_module("cli.render")
     centre, radius = cli_render.box_centre_and_radius(asset.normalised_to_world())
-    return core_module("camera").Camera.orbit(30.0, 20.0, 3.0 * radius, 40.0, width, height, target=centre,
+    return core_module("render.camera").Camera.orbit(30.0, 20.0, 3.0 * radius, 40.0, width, height, target=centre,
                                               orthographic=orthographic, ortho_scale=2.2 * radius)
 
 
 def compare(gpu_ready, asset, time=None, orthographic=False, tf="fire", **settings):
-    render = core_module("render")
-    glsl_renderer = addon_module("gpu_render").GlslRenderer(asset)
+    render = core_module("render.cpu_renderer")
+    glsl_renderer = addon_module("render.glsl_backend").GlslRenderer(asset)
     cam = camera(asset, orthographic=orthographic)
-    tf = core_module("transfer").resolve_tf(tf)
+    tf = core_module("render.transfer").resolve_tf(tf)
     box = asset.normalised_to_world()
     s = render.RenderSettings(**settings)
     gpu = glsl_renderer.render(cam, tf, s, box, time)
-    ref = render.render(core_module("evaluator").AssetField(asset, time), cam, tf, s, box)
+    ref = render.render(core_module("evaluation.evaluator").AssetField(asset, time), cam, tf, s, box)
     assert ref.rgba[..., 3].max() > 0.3, "the view must show the volume"
-    quality = core_module("image_metrics").psnr(ref.rgba, gpu.rgba)
+    quality = core_module("render.image_metrics").psnr(ref.rgba, gpu.rgba)
     assert quality >= 40.0, f"{settings}: {quality:.1f} dB"
     # The same pixels reach the depth threshold, at about the same depth (a step either way).
     assert (np.isinf(ref.depth) != np.isinf(gpu.depth)).mean() <= 0.01
@@ -118,10 +118,10 @@ def test_a_sequence_between_keyframes(gpu_ready, plume):
 
 
 def test_frames_larger_than_a_tile_are_marched_in_tiles(gpu_ready, monkeypatch):
-    gpu_render = addon_module("gpu_render")
+    gpu_render = addon_module("render.glsl_backend")
     asset = trained()
     cam = camera(asset, 50, 30)
-    tf = core_module("transfer").resolve_tf("fire")
+    tf = core_module("render.transfer").resolve_tf("fire")
     whole = gpu_render.GlslRenderer(asset).render(cam, tf)
     monkeypatch.setattr(gpu_render, "TILE", 16)
     tiled = gpu_render.GlslRenderer(asset).render(cam, tf)
@@ -133,11 +133,11 @@ def test_the_overlay_draws_a_marched_frame_like_the_cpu_preview(gpu_ready):
     """The viewport path: march into textures, draw them with the preview shader into a
     framebuffer (no read-back in between), compare with the CPU image of the same camera."""
     gpu = gpu_ready
-    overlay = addon_module("overlay")
+    overlay = addon_module("render.viewport")
     asset = trained()
     cam = camera(asset)
-    tf = core_module("transfer").resolve_tf("fire")
-    marched = addon_module("gpu_render").GlslRenderer(asset).march(cam, tf, None, asset.normalised_to_world())
+    tf = core_module("render.transfer").resolve_tf("fire")
+    marched = addon_module("render.glsl_backend").GlslRenderer(asset).march(cam, tf, None, asset.normalised_to_world())
     offscreen = gpu.types.GPUOffScreen(cam.width, cam.height, format="RGBA32F")
     with offscreen.bind():
         fb = gpu.state.active_framebuffer_get()
@@ -147,10 +147,10 @@ def test_the_overlay_draws_a_marched_frame_like_the_cpu_preview(gpu_ready):
     offscreen.free()
     buf.dimensions = cam.width * cam.height * 4
     drawn = np.array(buf, dtype=np.float32).reshape(cam.height, cam.width, 4)[::-1]
-    render = core_module("render")
-    ref = render.render(core_module("evaluator").AssetField(asset), cam, tf, render.RenderSettings(),
+    render = core_module("render.cpu_renderer")
+    ref = render.render(core_module("evaluation.evaluator").AssetField(asset), cam, tf, render.RenderSettings(),
                         asset.normalised_to_world())
-    assert core_module("image_metrics").psnr(ref.rgba, drawn) >= 40.0
+    assert core_module("render.image_metrics").psnr(ref.rgba, drawn) >= 40.0
 
 
 def test_gpu_is_a_device_auto_skips_on_a_software_rasteriser(gpu_ready):
@@ -189,15 +189,15 @@ def test_render_neural_volume_on_the_gpu_device(gpu_ready, blank, fuel_asset):
     try:
         for device in ("cpu", "gpu"):
             prefs.render_device = device
-            addon_module("renderers").clear()
+            addon_module("render.renderer_cache").clear()
             assert bpy.ops.neuvol.render() == {"FINISHED"}
             pixels = np.empty(48 * 36 * 4, dtype=np.float32)
             bpy.data.images["Neural Volume Render"].pixels.foreach_get(pixels)
             images[device] = pixels.reshape(36, 48, 4)
-            asset = addon_module("storage").load_object_asset(obj)
-            assert addon_module("renderers").asset_renderer(asset, "render").backend == device
+            asset = addon_module("scene.storage").load_object_asset(obj)
+            assert addon_module("render.renderer_cache").asset_renderer(asset, "render").backend == device
     finally:
         prefs.render_device = "auto"
-        addon_module("renderers").clear()
+        addon_module("render.renderer_cache").clear()
     assert images["cpu"][..., 3].max() > 0.1
-    assert core_module("image_metrics").psnr(images["cpu"], images["gpu"]) >= 40.0
+    assert core_module("render.image_metrics").psnr(images["cpu"], images["gpu"]) >= 40.0

@@ -43,7 +43,7 @@ def test_preview_rays_match_view3d_utils(blank, perspective):
     from bpy_extras import view3d_utils
 
     region, rv3d = fake_view(perspective)
-    camera = addon_module("look").view_camera(region, rv3d)
+    camera = addon_module("render.inputs").view_camera(region, rv3d)
     assert (camera.width, camera.height) == (64, 48)
     cols, rows = np.array([0, 17, 63, 31]), np.array([0, 40, 47, 23])
     origins, dirs, _ = camera.rays(cols, rows)
@@ -58,12 +58,12 @@ def test_preview_rays_match_view3d_utils(blank, perspective):
     want = view3d_utils.location_3d_to_region_2d(region, rv3d, point)
     got = camera.project(np.array([point]))[0]
     np.testing.assert_allclose(got, (want.x, region.height - want.y), atol=1e-4)
-    half = addon_module("look").view_camera(region, rv3d, scale=8)
+    half = addon_module("render.inputs").view_camera(region, rv3d, scale=8)
     assert (half.width, half.height) == (8, 6)
 
 
 def test_progressive_passes_go_coarse_to_fine_and_restart_on_change(addon):
-    overlay = addon_module("overlay")
+    overlay = addon_module("render.viewport")
     started = []
 
     def make_job(scale):
@@ -84,7 +84,7 @@ def test_progressive_passes_go_coarse_to_fine_and_restart_on_change(addon):
 
 
 def test_a_changed_view_cancels_the_running_pass(addon):
-    overlay = addon_module("overlay")
+    overlay = addon_module("render.viewport")
     gate = threading.Event()
 
     def slow(scale):
@@ -122,7 +122,7 @@ def _draw(gpu, overlay, rgba, depth, projection, scene_depth: float):
 
 def test_preview_image_draws_into_a_framebuffer(gpu_ready):
     gpu = gpu_ready
-    overlay = addon_module("overlay")
+    overlay = addon_module("render.viewport")
     h, w = 6, 8
     rgba = np.zeros((h, w, 4), dtype=np.float32)
     rgba[0, :, :] = (0.5, 0.25, 0.0, 0.5)  # top row: half-transparent orange, premultiplied
@@ -136,7 +136,7 @@ def test_preview_is_hidden_by_what_lies_in_front(gpu_ready):
     """The preview is depth-tested: a mesh nearer than the volume hides it, one behind does not;
     pixels that never reached the depth threshold sit at the far plane."""
     gpu = gpu_ready
-    overlay = addon_module("overlay")
+    overlay = addon_module("render.viewport")
     near, far = 0.1, 100.0
     projection = Matrix(((1, 0, 0, 0), (0, 1, 0, 0), (0, 0, -(far + near) / (far - near), -2 * far * near / (far - near)),
                          (0, 0, -1, 0)))
@@ -158,7 +158,7 @@ def test_preview_is_hidden_by_what_lies_in_front(gpu_ready):
 
 
 def test_previews_follow_everything_they_show_and_forget_hidden_views(blank, fuel_asset):
-    overlay = addon_module("overlay")
+    overlay = addon_module("render.viewport")
     assert bpy.ops.neuvol.import_volume(filepath=str(fuel_asset)) == {"FINISHED"}
     obj = blank.active_object
     region, rv3d = fake_view(True)

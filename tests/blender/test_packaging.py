@@ -13,7 +13,7 @@ pytestmark = pytest.mark.blender
 
 def test_zip_holds_the_extension_and_no_development_files(extension_zip):
     names = zipfile.ZipFile(extension_zip).namelist()
-    assert {"blender_manifest.toml", "__init__.py", "addon/__init__.py", "core/asset.py"} <= set(names)
+    assert {"blender_manifest.toml", "__init__.py", "addon/__init__.py", "core/asset/format.py"} <= set(names)
     for name in names:
         top = name.split("/")[0]
         assert top not in {"tests", "tools", "examples", "benchmarks", "docs", ".venv", ".git", ".ci",
@@ -24,7 +24,7 @@ def test_zip_holds_the_extension_and_no_development_files(extension_zip):
 def test_installed_from_the_zip_and_enabled(addon, extension_zip):
     installed = Path(addon.__file__).resolve().parent
     assert ROOT not in installed.parents and installed != ROOT
-    assert (installed / "core" / "volume.py").is_file()
+    assert (installed / "core" / "volume" / "volume.py").is_file()
     assert MODULE in bpy.context.preferences.addons
     for op in ("import_volume", "compress", "cancel_compress", "render", "decode_to_volume", "check_training_python"):
         getattr(bpy.ops.neuvol, op).get_rna_type()  # KeyError when not registered
@@ -53,13 +53,13 @@ def test_disable_and_enable_again_leave_nothing_behind(addon):
     assert "neuvol" not in bpy.types.Object.bl_rna.properties
     assert not hasattr(bpy.types, "NEUVOL_OT_compress")
     assert len(bpy.app.handlers.save_pre) == handlers_before - 1
-    overlay = sys_module(f"{MODULE}.addon.overlay")
+    overlay = sys_module(f"{MODULE}.addon.render.viewport")
     assert overlay._handle is None
     addon_utils.enable(MODULE, default_set=True)
     assert "neuvol" in bpy.types.Object.bl_rna.properties
     assert hasattr(bpy.types, "NEUVOL_OT_compress")
     assert len(bpy.app.handlers.save_pre) == handlers_before
-    assert sys_module(f"{MODULE}.addon.overlay")._handle is not None
+    assert sys_module(f"{MODULE}.addon.render.viewport")._handle is not None
 
 
 def release_manifest(zip_path):
@@ -95,7 +95,7 @@ def test_release_build_makes_one_zip_per_platform_with_only_its_wheels(builder, 
         want = sorted("wheels/{}-{}-cp311-cp311-{}.whl".format(*r.split("=="), tags[platform])
                       for r in builder.BUNDLED)
         assert sorted(n for n in names if n.startswith("wheels/")) == want
-        assert "core/kernels_cpu.py" in names and not any(n.startswith(("tests/", ".whl/")) for n in names)
+        assert "core/cpu_kernels/forward.py" in names and not any(n.startswith(("tests/", ".whl/")) for n in names)
         manifest = release_manifest(zip_path)
         assert manifest["build"]["generated"]["platforms"] == [platform]
         assert sorted(w.removeprefix("./") for w in manifest["build"]["generated"]["wheels"]) == want

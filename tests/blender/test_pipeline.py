@@ -22,7 +22,7 @@ def addon_module(name):
 
 @pytest.fixture
 def volume_io(addon):
-    return core_module("volume_io")
+    return core_module("volume.files")
 
 
 def test_raw_import_is_fitted_at_the_cursor_with_the_original_shown(blank, volume_io):
@@ -33,7 +33,7 @@ def test_raw_import_is_fitted_at_the_cursor_with_the_original_shown(blank, volum
     obj = blank.active_object
     s = obj.neuvol
     assert tuple(s.source_dims) == (64, 33, 32) and s.source_dtype == "uint8"
-    box = addon_module("placement").box_to_world(obj.matrix_world)
+    box = addon_module("scene.placement").box_to_world(obj.matrix_world)
     corners = box @ np.array([[0, 0, 0, 1], [1, 1, 1, 1.0]]).T
     np.testing.assert_allclose(corners[:3, 1] - corners[:3, 0], [2.0, 2.0 * 33 / 64, 1.0], atol=1e-5)
     np.testing.assert_allclose((corners[:3, 0] + corners[:3, 1]) / 2, [1, 2, 3], atol=1e-5)
@@ -51,7 +51,7 @@ def test_raw_import_is_fitted_at_the_cursor_with_the_original_shown(blank, volum
 
 def test_raw_dims_are_prefilled_from_the_file_name(addon, volume_io):
     props = SimpleProps(filepath=str(data_file(FUEL)))
-    assert addon_module("ops_import").NEUVOL_OT_import_volume.check(props, None) is True
+    assert addon_module("operators.import_volume").NEUVOL_OT_import_volume.check(props, None) is True
     assert tuple(props.dims) == (64, 33, 32) and props.dtype == "uint8"
 
 
@@ -63,7 +63,7 @@ class SimpleProps:
 def test_compress_decode_and_cycles_render(blank, volume_io, tmp_path):
     require_openvdb()
     require_module("torch")
-    core_module("cli")
+    core_module("cli.commands")
     path = data_file(FUEL)
     bpy.ops.neuvol.import_volume(filepath=str(path))
     obj = blank.active_object
@@ -103,7 +103,7 @@ def test_compress_decode_and_cycles_render(blank, volume_io, tmp_path):
     s.original.hide_render = True  # only the decoded volume renders
     assert not s.decoded.hide_render
     bpy.ops.render.render(write_still=True)
-    from neuvol.core.image_io import load_exr
+    from neuvol.core.render.image_files import load_exr
 
     rgba, _ = load_exr(tmp_path / "cycles.exr")
     assert rgba[..., 3].max() > 0.01, "the decoded volume should show in Cycles"
@@ -112,7 +112,7 @@ def test_compress_decode_and_cycles_render(blank, volume_io, tmp_path):
 
 def test_vdb_import_and_from_volume_object(blank, volume_io, tmp_path):
     require_openvdb()
-    from neuvol.core.volume import Volume
+    from neuvol.core.volume.volume import Volume
 
     data = np.full((6, 5, 4), 0.1, dtype=np.float32)  # no zero voxels: VDB keeps the full box
     data[2:4, 1:4, 1:3] = 1.0
@@ -124,7 +124,7 @@ def test_vdb_import_and_from_volume_object(blank, volume_io, tmp_path):
     assert bpy.ops.neuvol.import_volume(filepath=str(vdb)) == {"FINISHED"}
     obj = blank.active_object
     assert tuple(obj.neuvol.source_dims) == (4, 5, 6) and obj.neuvol.source_grid == "density"
-    np.testing.assert_allclose(addon_module("placement").box_to_world(obj.matrix_world),
+    np.testing.assert_allclose(addon_module("scene.placement").box_to_world(obj.matrix_world),
                                Volume(data, index_to_world=i2w).normalised_to_world(), atol=1e-5)
     original = obj.neuvol.original
     np.testing.assert_allclose(np.array(original.matrix_world), np.eye(4), atol=1e-6)
@@ -138,4 +138,4 @@ def test_vdb_import_and_from_volume_object(blank, volume_io, tmp_path):
     made = blank.active_object
     assert made.neuvol.is_neural and made.neuvol.original == native
     want = np.array(native.matrix_world) @ Volume(data, index_to_world=i2w).normalised_to_world()
-    np.testing.assert_allclose(addon_module("placement").box_to_world(made.matrix_world), want, atol=1e-5)
+    np.testing.assert_allclose(addon_module("scene.placement").box_to_world(made.matrix_world), want, atol=1e-5)

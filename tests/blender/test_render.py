@@ -38,11 +38,11 @@ def add_camera(context, location=(0.0, -6.0, 1.0), target=(0.0, 0.0, 0.0), size=
 
 
 def test_imported_asset_sits_where_its_box_maps(blank, fuel_asset):
-    from neuvol.core.asset import load_asset
+    from neuvol.core.asset.format import load_asset
 
     asset = load_asset(fuel_asset)
     obj = import_asset(fuel_asset)
-    box = addon_module("placement").box_to_world(obj.matrix_world)
+    box = addon_module("scene.placement").box_to_world(obj.matrix_world)
     np.testing.assert_allclose(box, asset.normalised_to_world(), atol=1e-4)
     assert tuple(obj.neuvol.source_dims) == (64, 33, 32)
     assert obj.neuvol.asset_bytes == fuel_asset.stat().st_size and obj.neuvol.psnr_db > 0
@@ -50,12 +50,12 @@ def test_imported_asset_sits_where_its_box_maps(blank, fuel_asset):
 
 
 def test_render_to_image_and_exr_matches_the_core_renderer(blank, fuel_asset, tmp_path):
-    from neuvol.core.asset import load_asset
-    from neuvol.core.camera import Camera
-    from neuvol.core.evaluator import AssetField
-    from neuvol.core.image_io import load_exr
-    from neuvol.core.render import RenderSettings, render
-    from neuvol.core.transfer import TransferFunction
+    from neuvol.core.asset.format import load_asset
+    from neuvol.core.render.camera import Camera
+    from neuvol.core.evaluation.evaluator import AssetField
+    from neuvol.core.render.image_files import load_exr
+    from neuvol.core.render.cpu_renderer import RenderSettings, render
+    from neuvol.core.render.transfer import TransferFunction
 
     obj = import_asset(fuel_asset)
     # Make the box about 2 units wide at the origin so the camera frames it.
@@ -96,7 +96,7 @@ def test_render_to_image_and_exr_matches_the_core_renderer(blank, fuel_asset, tm
 
 
 def test_asset_survives_save_and_reload_external_and_embedded(blank, fuel_asset, tmp_path):
-    storage = addon_module("storage")
+    storage = addon_module("scene.storage")
     package = addon_module("package")
     obj = import_asset(fuel_asset)
     name = obj.name
@@ -168,16 +168,16 @@ def test_render_neural_volume_stores_the_image_and_reuses_it(blank, fuel_asset):
 def test_render_device_preference_picks_the_backend(blank, fuel_asset, monkeypatch):
     """Auto without a GPU renders on the CPU; CUDA without one is a reported error, not a crash;
     the renderer (and so the uploaded asset) is reused between renders."""
-    driver = importlib.import_module(f"{MODULE}.core.backends.driver")
+    driver = importlib.import_module(f"{MODULE}.core.backends.cuda_driver")
     monkeypatch.setattr(driver, "cuda_status", lambda: (False, "no NVIDIA driver: libcuda.so not found"))
-    renderers = addon_module("renderers")
+    renderers = addon_module("render.renderer_cache")
     renderers.clear()
     obj = import_asset(fuel_asset)
     add_camera(blank, size=(16, 12))
     prefs = addon_module("preferences").preferences()
     prefs.render_device = "auto"
     assert bpy.ops.neuvol.render() == {"FINISHED"}
-    asset = addon_module("storage").load_object_asset(obj)
+    asset = addon_module("scene.storage").load_object_asset(obj)
     r = renderers.asset_renderer(asset, "render")
     assert r.backend == "cpu" and renderers.asset_renderer(asset, "render") is r
     prefs.render_device = "cuda"

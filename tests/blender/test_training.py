@@ -1,4 +1,4 @@
-"""The training subprocess plumbing (addon/training.py), driven against a fake CLI that speaks
+"""The training subprocess plumbing (addon/jobs/training_process.py), driven against a fake CLI that speaks
 the real protocol; no Blender needed."""
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from support.blender import FAKE_CLI
-from neuvol.addon.background import JobError
-from neuvol.addon.training import (TrainingJob, cli_command, compress_args, format_phase, format_progress,
+from neuvol.addon.jobs.worker import JobError
+from neuvol.addon.jobs.training_process import (TrainingJob, cli_command, compress_args, format_phase, format_progress,
                                    parse_event)
 
 
@@ -122,7 +122,7 @@ def test_bootstrap_binds_the_package_name_to_any_directory(tmp_path, package):
 
 def test_handed_modules_fill_gaps_only(tmp_path):
     """The child gets a handed module it lacks, from the folder named; its own modules win."""
-    from neuvol.addon.training import module_command
+    from neuvol.addon.jobs.training_process import module_command
 
     root = tmp_path / "pkg"
     (root / "core").mkdir(parents=True)
@@ -142,7 +142,7 @@ def test_handed_modules_fill_gaps_only(tmp_path):
 
 
 def test_check_python_reports_what_the_interpreter_imports(tmp_path):
-    from neuvol.addon.training import check_python
+    from neuvol.addon.jobs.training_process import check_python
     from neuvol.core.environment import PYTHON
 
     root = Path(__file__).resolve().parents[2]

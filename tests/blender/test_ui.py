@@ -20,7 +20,7 @@ def addon_module(name):
 
 def draw_panels(context) -> dict[str, drawing.Layout]:
     drawn = {}
-    for cls in addon_module("ui").CLASSES:
+    for cls in addon_module("ui.panels").CLASSES:
         layout = drawing.draw(bpy, cls, context)
         if layout is not None:
             drawn[cls.__name__] = layout
@@ -63,7 +63,7 @@ def test_panels_through_import_training_and_result(blank, tmp_path):
     assert ("prop", "latent_coding") in drawn["NEUVOL_PT_compress"].lines
     assert ("color_ramp", "color_ramp") in drawn["NEUVOL_PT_look"].lines
 
-    ops_compress, training, jobs = addon_module("ops_compress"), addon_module("training"), addon_module("jobs")
+    ops_compress, training, jobs = addon_module("operators.compress"), addon_module("jobs.training_process"), addon_module("jobs")
     obj.neuvol.latent_coding = "1.5"  # the panel's choice reaches the CLI (a raw source: every Blender has it)
     chosen = ops_compress.training_args(obj, str(tmp_path / "a.nvol"), 50, 5, "cpu", 0, tmp_path)[1]
     assert chosen[chosen.index("--latent-bits") + 1] == "1.5"
@@ -92,7 +92,7 @@ def test_panels_through_import_training_and_result(blank, tmp_path):
 
 def test_preferences_show_the_training_python_check(blank, tmp_path):
     prefs = addon_module("preferences").preferences()
-    training_python = addon_module("training_python")
+    training_python = addon_module("jobs.training_python")
     before = prefs.python_path
     try:
         prefs.python_path = str(tmp_path / "no-python")

@@ -65,7 +65,7 @@ class Session:
 
         bpy, context = self.bpy, self.bpy.context
         drawn = {}
-        ui = self.ext("addon.ui")
+        ui = self.ext("addon.ui.panels")
         for cls in ui.CLASSES:
             layout = drawing.draw(bpy, cls, context)
             if layout is not None:
@@ -112,7 +112,7 @@ class Session:
 
     def preferences(self):
         prefs = self.ext("addon.preferences").preferences()
-        tp = self.ext("addon.training_python")
+        tp = self.ext("addon.jobs.training_python")
         first = self.draw_everything()["preferences"]
         check(any("Not checked yet" in t for t in first), f"preferences before a check: {first}")
 
@@ -159,7 +159,7 @@ class Session:
         check(obj.neuvol.asset_path == "//fuel.nvol" and asset.is_file(), f"asset at {obj.neuvol.asset_path}")
         check(facts["psnr_db"] > 25, f"fuel trained to only {facts['psnr_db']} dB")
         obj.neuvol.embed = True
-        check(len(self.ext("addon.storage").embedded_bytes(obj)) == asset.stat().st_size, "embedded copy differs")
+        check(len(self.ext("addon.scene.storage").embedded_bytes(obj)) == asset.stat().st_size, "embedded copy differs")
         bpy.ops.wm.save_mainfile()
         return {**facts, "original_shown": obj.neuvol.original is not None}
 
@@ -178,7 +178,7 @@ class Session:
         obj = bpy.context.active_object
         check(obj.neuvol.source_grid == "density", f"grid {obj.neuvol.source_grid!r}")
         facts = self._compress(obj, ratio=20)
-        asset = self.ext("addon.storage").load_object_asset(obj)
+        asset = self.ext("addon.scene.storage").load_object_asset(obj)
         check(asset.header["source"]["name"] == frame.name, f"the asset names {asset.header['source']['name']}")
         check(not any((self.out / "user").rglob("*.npz")), "hand-over files were left behind")
         bpy.ops.wm.save_mainfile()
@@ -189,7 +189,7 @@ class Session:
         bpy.ops.wm.read_homefile(app_template="", use_empty=True)
         bpy.ops.wm.open_mainfile(filepath=str(self.out / "scene.blend"))
         obj = bpy.data.objects["fuel"]
-        storage = self.ext("addon.storage")
+        storage = self.ext("addon.scene.storage")
         from_file = storage.load_object_asset(obj)
         moved = self.out / "fuel.nvol.moved"
         os.replace(self.out / "fuel.nvol", moved)
@@ -217,7 +217,7 @@ class Session:
         obj.neuvol.density_scale = 4.0
         exr = self.out / "neural.exr"
         check(bpy.ops.neuvol.render(filepath=str(exr)) == {"FINISHED"}, "render failed")
-        rgba, depth = self.ext("core.image_io").load_exr(exr)
+        rgba, depth = self.ext("core.render.image_files").load_exr(exr)
         check(rgba.shape == (48, 64, 4) and depth is not None, f"EXR shape {rgba.shape}, depth {depth is not None}")
         check(rgba[..., 3].max() > 0.05, f"the render is empty (alpha max {rgba[..., 3].max():.3f})")
         return {"alpha_max": round(float(rgba[..., 3].max()), 3), "covered": round(float((rgba[..., 3] > 0.01).mean()), 3)}
@@ -234,7 +234,7 @@ class Session:
         check(bpy.ops.neuvol.decode_to_volume(resolution=(16, 8, 8)) == {"FINISHED"}, "decode failed")
         obj = bpy.data.objects["fuel"]
         path = bpy.path.abspath(obj.neuvol.decoded.data.filepath)
-        back = self.ext("core.volume_io").read_volume(path)
+        back = self.ext("core.volume.files").read_volume(path)
         check(back.dims == (16, 8, 8) and 0.1 < back.data.max() <= 1.0, f"decoded {back.dims}, max {back.data.max()}")
         return {"file": Path(path).name}
 

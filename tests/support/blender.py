@@ -3,7 +3,7 @@
 Blender's user directory is pointed at a temporary folder before bpy is imported, so nothing is
 written to the real user's preferences or extension folders; tests/blender/conftest.py removes it
 at the end of the session. Imported as `support.blender` (never `from conftest import`: several
-conftest.py files share that name).
+tests' conftest modules share that name).
 """
 from __future__ import annotations
 

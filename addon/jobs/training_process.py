@@ -1,0 +1,359 @@
+"""Training in a separate process, watched from Blender without blocking it.
+
+Training needs PyTorch, which Blender's Python usually lacks, and takes minutes; so it runs as
+`neuvol compress ... --progress jsonl` in the Training Python (`training_python.py`: which one,
+what it is handed, what it can do). That process prints one JSON object per line; a `stop` line
+on its stdin (or SIGINT/SIGTERM) makes it stop early, save the best model so far and still print
+its final "done" line. Nothing
+here imports bpy: the modal operator and the blocking `execute` both drive a `TrainingJob` by
+calling `poll()`.
+"""
+from __future__ import annotations
+
+import json
+import os
+import queue
+import subprocess
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from .worker import JobError
+
+# Runs a module of the package (the CLI, or core.environment for the check) in another Python,
+# with the package name bound to the extension's own directory, whatever that directory is called.
+# The child imports the package under the SAME dotted name it has in Blender
+# (bl_ext.<repo>.neuvol): numba's on-disk kernel cache next to the sources pickles references to
+# that module name, so a process that imported it as plain `neuvol` failed to load a cache
+# Blender had written ("No module named 'bl_ext'") — and shares it correctly this way.
+# `handed` maps top-level module names (numba, llvmlite) to the folder Blender imports them from
+# (the extension's bundled wheels): a finder placed after the child's own ones resolves exactly
+# those names there, so the child gets what it lacks and nothing else of Blender's environment.
+BOOTSTRAP = (
+    "import importlib.abc, importlib.machinery, importlib.util, json, runpy, sys, types\n"
+    "root, name, module, handed = sys.argv[1], sys.argv[2], sys.argv[3], json.loads(sys.argv[4])\n"
+    "class Handed(importlib.abc.MetaPathFinder):\n"
+    "    def find_spec(self, fullname, path=None, target=None):\n"
+    "        if path is None and fullname in handed:\n"
+    "            return importlib.machinery.PathFinder.find_spec(fullname, [handed[fullname]])\n"
+    "        return None\n"
+    "sys.meta_path.append(Handed())\n"
+    "parts = name.split('.')\n"
+    "for i in range(1, len(parts)):\n"
+    "    parent = '.'.join(parts[:i])\n"
+    "    if parent not in sys.modules:\n"
+    "        pkg = types.ModuleType(parent)\n"
+    "        pkg.__path__ = []\n"
+    "        sys.modules[parent] = pkg\n"
+    "spec = importlib.util.spec_from_file_location(name, root + '/__init__.py',"
+    " submodule_search_locations=[root])\n"
+    "package = importlib.util.module_from_spec(spec)\n"
+    "sys.modules[name] = package\n"
+    "spec.loader.exec_module(package)\n"
+    "sys.argv = ['neuvol'] + sys.argv[5:]\n"
+    "runpy.run_module(name + '.' + module, run_name='__main__', alter_sys=True)\n"
+)
+
+
+SNAPSHOT_EVERY_S = 3.0  # how often training saves the network so far for the viewport (core/train/snapshots.py)
+
+
+def module_command(python: str, root: str | os.PathLike, module: str, args: list[str], package: str = "neuvol",
+                   handed: dict[str, str] | None = None) -> list[str]:
+    """argv that runs `<package>.<module> ARGS` from the package directory `root` in `python`."""
+    return [python, "-c", BOOTSTRAP, str(Path(root).resolve()), package, module, json.dumps(handed or {}), *args]
+
+
+def cli_command(python: str, root: str | os.PathLike, args: list[str], package: str = "neuvol",
+                handed: dict[str, str] | None = None) -> list[str]:
+    """argv that runs `<package>.core.cli ARGS` (the `neuvol` command line) in `python`."""
+    return module_command(python, root, "core.cli", args, package, handed)
+
+
+def compress_args(source: str, output: str, ratio: float, time_limit: float, device: str,
+                  max_bytes: int = 0, shape: tuple[int, int, int] | None = None, dtype: str = "",
+                  grid: str = "", frames: str = "", keyframe_every: int = 10, train_every: int = 1,
+                  snapshot_every: float = SNAPSHOT_EVERY_S, latent_bits: str = "auto") -> list[str]:
+    """CLI arguments for one compression run with JSON-lines progress.
+
+    The size target is `max_bytes` when it is set (> 0), else `ratio` (the CLI takes one of them).
+    `frames` (A-B[:STEP] text) makes `source` a frame pattern, trained as one sequence asset.
+    `latent_bits`: the CLI's --latent-bits (auto, plain or a number of bits), left to its default
+    when auto.
+    """
+    args = ["compress", source, "-o", output]
+    args += ["--max-bytes", str(int(max_bytes))] if max_bytes > 0 else ["--ratio", f"{ratio:g}"]
+    args += ["--time-limit", f"{time_limit:g}", "--device", device, "--progress", "jsonl"]
+    if snapshot_every > 0:
+        args += ["--snapshot-every", f"{snapshot_every:g}"]
+    if shape is not None:
+        args += ["--shape", *(str(int(n)) for n in shape)]
+    if dtype:
+        args += ["--dtype", dtype]
+    if grid:
+        args += ["--grid", grid]
+    if latent_bits != "auto":
+        args += ["--latent-bits", latent_bits]
+    if frames:
+        args += ["--frames", frames, "--keyframe-every", str(int(keyframe_every)),
+                 "--train-every", str(int(train_every))]
+    return args
+
+
+def parse_event(line: str) -> dict | None:
+    """The JSON event on one stdout line, or None for anything else (stray prints, blank lines)."""
+    line = line.strip()
+    if not line.startswith("{"):
+        return None
+    try:
+        event = json.loads(line)
+    except json.JSONDecodeError:
+        return None
+    return event if isinstance(event, dict) and "event" in event else None
+
+
+def format_progress(event: dict) -> str:
+    """One status line for a progress event: epoch, training frames of a sequence, PSNR (pooled
+    over those frames) and time left."""
+    parts = [f"epoch {event.get('epoch', 0)}/{event.get('epochs', 0)}"]
+    if int(event.get("frames", 1) or 1) > 1:
+        parts.append(f"{int(event['frames'])} training frames")
+    if event.get("psnr_db") is not None:
+        parts.append(f"{float(event['psnr_db']):.1f} dB")
+    if event.get("eta_s") is not None:
+        parts.append(f"ETA {format_seconds(float(event['eta_s']))}")
+    return " · ".join(parts)
+
+
+PHASES = {"scan": "reading the frames", "load": "loading", "search": "choosing the latent grid's bits per value and features",
+          "train": "training", "evaluate": "measuring quality", "save": "saving"}
+
+
+def format_phase(event: dict) -> str:
+    """The status line while the child does something other than an epoch (core/train/trainer.Phase)."""
+    return PHASES.get(str(event.get("phase")), str(event.get("phase", ""))) + "…"
+
+
+def format_seconds(seconds: float) -> str:
+    seconds = max(0.0, seconds)
+    if seconds < 60:
+        return f"{seconds:.0f} s"
+    minutes, secs = divmod(int(round(seconds)), 60)
+    return f"{minutes} min {secs:02d} s"
+
+
+@dataclass
+class TrainingJob:
+    """One training process and what it has reported so far.
+
+    `prepare` (optional) runs on a worker thread before the process starts: checking the
+    Training Python and writing hand-over files take seconds to minutes and must not freeze
+    Blender; it gets a `should_stop()` to honour a cancel and raises `NeuvolError` for a user
+    problem. Reader threads move stdout lines into a queue and collect stderr, so `poll()` never
+    blocks and a chatty child never stalls on a full pipe. `close()` ends the job for good and
+    runs `cleanup` (removing hand-over files) once.
+    """
+
+    command: list[str]
+    env: dict[str, str] | None = None
+    prepare: Callable[[Callable[[], bool]], None] | None = None
+    cleanup: Callable[[], None] | None = None
+    fraction: float = 0.0
+    status: str = "starting"
+    last_progress: dict | None = None
+    result: dict | None = None
+    error: str | None = None
+    cancelled: bool = False
+    _process: subprocess.Popen | None = field(default=None, repr=False)
+    _lines: queue.Queue = field(default_factory=queue.Queue, repr=False)
+    _stderr: list[str] = field(default_factory=list, repr=False)
+    _threads: list[threading.Thread] = field(default_factory=list, repr=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _preparing: threading.Thread | None = field(default=None, repr=False)
+    _closed: bool = field(default=False, repr=False)
+
+    def start(self) -> "TrainingJob":
+        if self.prepare is None:
+            self._launch()
+        else:
+            self.status = "preparing"
+            self._preparing = threading.Thread(target=self._prepare_then_launch, daemon=True)
+            self._preparing.start()
+        return self
+
+    def _prepare_then_launch(self) -> None:
+        from ...core.errors import NeuvolError
+
+        try:
+            self.prepare(lambda: self.cancelled)
+        except NeuvolError as exc:
+            self.error = str(exc)
+            return
+        except Exception as exc:  # noqa: BLE001 - a bug: reported as the job's failure, traceback kept on stderr
+            import traceback
+
+            traceback.print_exc()
+            self.error = f"preparing the training failed: {' '.join(str(exc).split()) or type(exc).__name__}"
+            return
+        with self._lock:
+            if self.cancelled:
+                self.error = "cancelled before training started"
+            else:
+                self._launch()
+
+    def _launch(self) -> None:
+        kwargs = {}
+        if os.name == "nt":  # its own process group: a Ctrl+C in Blender's console is not for it
+            kwargs["creationflags"] = subprocess.CREATE_NEW_PROCESS_GROUP
+        self.status = "starting"
+        try:
+            self._process = subprocess.Popen(
+                self.command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                text=True, encoding="utf-8", errors="replace", bufsize=1, env=self.env, **kwargs)
+        except OSError as exc:
+            self.error = f"cannot start {self.command[0]} ({exc.strerror or exc})"
+            return
+        for stream, sink in ((self._process.stdout, self._lines.put), (self._process.stderr, self._stderr.append)):
+            thread = threading.Thread(target=_pump, args=(stream, sink), daemon=True)
+            thread.start()
+            self._threads.append(thread)
+
+    @property
+    def running(self) -> bool:
+        return self.result is None and self.error is None
+
+    def poll(self, on_event=None) -> list[dict]:
+        """Take in what the process printed since the last call; return the new events.
+
+        on_event(job, event) runs after each event is applied, so it sees the job as of that event.
+        """
+        exited = self._process is not None and self._process.poll() is not None
+        if exited:
+            for thread in self._threads:
+                thread.join(timeout=5)
+        events = []
+        while True:
+            try:
+                line = self._lines.get_nowait()
+            except queue.Empty:
+                break
+            event = parse_event(line)
+            if event is not None:
+                events.append(event)
+                self._apply(event)
+                if on_event is not None:
+                    on_event(self, event)
+        if exited and self.running:
+            self.error = self._failure_message()
+        return events
+
+    def cancel(self) -> None:
+        """Ask the process to stop early (a `stop` line on its stdin: the JSON-lines protocol's
+        request, the same on every OS); it saves its best model and still reports "done".
+        Before the process started, it never starts."""
+        with self._lock:
+            if not self.running or self.cancelled:  # asked already: the process ignores repeats anyway
+                return
+            self.cancelled = True
+            self.status = "stopping (keeping the best model so far)"
+            if self._process is None or self._process.poll() is not None:
+                return
+            try:
+                self._process.stdin.write("stop\n")
+                self._process.stdin.flush()
+            except OSError:  # it is exiting already
+                pass
+
+    def kill(self) -> None:
+        """Stop without waiting for a save (Blender is closing or the add-on is unregistered)."""
+        with self._lock:
+            self.cancelled = True
+            if self._process is not None and self._process.poll() is None:
+                self._process.kill()
+                self._process.wait(timeout=10)
+
+    def close(self) -> None:
+        """End the job for good (killing a process still running) and run `cleanup` once."""
+        if self.running:
+            self.kill()
+        if self._preparing is not None:
+            self._preparing.join()
+        if not self._closed:
+            self._closed = True
+            if self.cleanup is not None:
+                self.cleanup()
+
+    def wait(self, interval: float = 0.1, on_progress=None) -> dict:
+        """Block until done (the operator's `execute`); returns the "done" event or raises."""
+        def progress_only(job, event):
+            if on_progress is not None and event.get("event") == "progress":
+                on_progress(job)
+
+        while self.running:
+            self.poll(progress_only)
+            if not self.running:
+                break
+            if self._process is not None:
+                try:
+                    self._process.wait(timeout=interval)
+                except subprocess.TimeoutExpired:
+                    pass
+            else:
+                time.sleep(interval)
+        if self.error is not None:
+            raise JobError(self.error)
+        return self.result
+
+    def _apply(self, event: dict) -> None:
+        kind = event.get("event")
+        if kind == "progress":
+            self.last_progress = event
+            self.fraction = min(1.0, max(0.0, float(event.get("fraction", 0.0))))
+            self.status = format_progress(event)
+        elif kind == "phase" and event.get("phase") != "train":  # training shows its epochs instead
+            self.status = format_phase(event)
+        elif kind == "done":
+            self.result = event
+            self.fraction = 1.0
+            self.status = "done"
+
+    def _failure_message(self) -> str:
+        code = self._process.returncode
+        lines = [line.strip() for line in self._stderr if line.strip()]
+        user = [line for line in lines if line.startswith("neuvol: error:")]
+        if user:
+            return user[-1].removeprefix("neuvol: error:").strip()
+        tail = lines[-1] if lines else "no output"
+        return f"training process exited with status {code} without finishing: {tail}"
+
+
+def _pump(stream, sink) -> None:
+    for line in stream:
+        sink(line)
+    stream.close()
+
+
+def check_python(python: str, root: str | os.PathLike, package: str = "neuvol",
+                 handed: dict[str, str] | None = None, timeout: float = 180.0):
+    """What `python` can do, as it would train: core.environment's report, run in that
+    interpreter with the modules it would be handed. Never raises for a broken interpreter: a
+    Python that does not start or answer is a report whose problem says so."""
+    from ...core.environment import Report
+
+    command = module_command(python, root, "core.environment", ["--json"], package, handed)
+    try:
+        done = subprocess.run(command, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                              encoding="utf-8", errors="replace", timeout=timeout)
+    except FileNotFoundError:
+        return Report("?", python, problems={"core": f"{python}: no such program"})
+    except OSError as exc:
+        return Report("?", python, problems={"core": f"{python}: cannot run it ({exc.strerror or exc})"})
+    except subprocess.TimeoutExpired:
+        return Report("?", python, problems={"core": f"{python}: no answer within {timeout:.0f} s"})
+    lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
+    if done.returncode != 0 or not lines:
+        tail = next((line.strip() for line in reversed(done.stderr.splitlines()) if line.strip()), "no output")
+        return Report("?", python, problems={"core": f"{python} exited with status {done.returncode}: {tail}"})
+    return Report.from_json(lines[-1])

@@ -1,0 +1,181 @@
+"""Compress: train the active neural volume's asset in a separate process.
+
+The Train button (`invoke`) and Repeat Last start the training as a background job
+(`addon/jobs/__init__.py`): Blender stays responsive, progress shows in the panel and the status bar, Cancel
+(or Esc over them) stops early and keeps the best model. A script's `bpy.ops.neuvol.compress()`
+(`wait=True`, the default) blocks until the asset is saved. Either way the result lands on the
+object as one undo step.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import bpy
+
+from .. import jobs
+from ..jobs import training_python
+from ..jobs.training_input import TrainingInput, training_input
+from ..jobs.training_process import TrainingJob, cli_command, compress_args, format_seconds
+from ..package import ROOT_DIR, ROOT_PACKAGE, cache_dir
+from ..reporting import reports_errors
+from ..scene.objects import active_neural_object, not_editable
+from ..scene.storage import asset_file, default_asset_path, forget_cached, has_asset, sync_embedding
+
+
+def training_args(obj, output: str, ratio: float, time_limit: float, device: str, max_bytes: int,
+                  folder: Path) -> tuple[TrainingInput, list[str]]:
+    """The training source (hand-over files planned in `folder`) and the CLI arguments for it."""
+    source = training_input(obj, folder)
+    args = compress_args(source.source, output, ratio, time_limit, device, max_bytes=max_bytes, shape=source.shape,
+                         dtype=source.dtype, frames=source.frames, keyframe_every=obj.neuvol.keyframe_every,
+                         train_every=obj.neuvol.train_every, latent_bits=obj.neuvol.latent_coding)
+    return source, args
+
+
+def own_asset_path(obj) -> None:
+    """Give `obj` an asset file no other object uses: a duplicate (Shift+D copies the properties)
+    must not train over its original's asset."""
+    mine = asset_file(obj)
+    if mine is None or any(o is not obj and getattr(o, "neuvol", None) is not None and o.neuvol.is_neural
+                           and asset_file(o) == mine for o in bpy.data.objects):
+        obj.neuvol.asset_path = default_asset_path(obj)
+
+
+def training_job(obj, ratio: float, time_limit: float, device: str, max_bytes: int) -> jobs.Job:
+    """The job that trains `obj`'s asset. Its work first checks the Training Python and writes the
+    hand-over files (on a worker thread), then runs the CLI there."""
+    from ...core.errors import NeuvolError
+
+    own_asset_path(obj)
+    output = str(asset_file(obj))
+    folder = Path(tempfile.mkdtemp(prefix=f"{bpy.path.clean_name(obj.name)}-", dir=cache_dir("training")))
+    try:
+        source, args = training_args(obj, output, ratio, time_limit, device, max_bytes, folder)
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+    python, handed = training_python.interpreter(), training_python.handed_modules()
+
+    def prepare(should_stop) -> None:
+        report = training_python.check(python, handed)
+        if not report.can_train:
+            raise NeuvolError(f"Training Python {python}: {report.summary()}. {training_python.SETUP_HINT}")
+        source.write_handover(should_stop)
+
+    Path(output).parent.mkdir(parents=True, exist_ok=True)
+    work = TrainingJob(cli_command(python, ROOT_DIR, args, ROOT_PACKAGE, handed), env=dict(os.environ),
+                       prepare=prepare, cleanup=lambda: shutil.rmtree(folder, ignore_errors=True))
+    return track(obj, work)
+
+
+def track(obj, work: TrainingJob) -> jobs.Job:
+    """The job that follows a training process for `obj` and records its outcome on it."""
+    first_asset = not has_asset(obj)
+    return jobs.Job("Training", obj.name, work, object_uid=obj.session_uid,
+                    finish=lambda job, o: _trained(job, o, first_asset), failed=_failed)
+
+
+def _trained(job: jobs.Job, obj, first_asset: bool) -> str:
+    """Record the result on the object (stats, embedded copy); after its first asset the
+    original is hidden in the viewport (not in renders: that is the artist's choice)."""
+    result = job.work.result
+    if obj is None:
+        return f"training finished; the asset is saved in {result['output']} (its object is gone)"
+    s = obj.neuvol
+    s.psnr_db = float(result.get("psnr_db", 0.0))
+    s.achieved_ratio = float(result.get("ratio", 0.0))
+    s.asset_bytes = int(result.get("asset_bytes", 0))
+    s.original_bytes = float(result.get("original_bytes", s.original_bytes))
+    s.train_seconds = float(result.get("train_seconds", 0.0))
+    frames = f" over {result['frames']} frames ({len(result.get('keyframes', []))} keyframes)" if result.get("frames") else ""
+    s.status = (f"{'stopped early' if job.work.cancelled else 'done'}: {s.psnr_db:.2f} dB{frames}, "
+                f"ratio {s.achieved_ratio:.1f}, {s.asset_bytes} bytes in {format_seconds(s.train_seconds)}")
+    sync_embedding(obj)
+    forget_cached(obj)
+    original = s.original
+    if first_asset and original is not None and original.name in bpy.context.view_layer.objects:
+        original.hide_set(True)
+    return f"{obj.name}: {s.status}"
+
+
+def _failed(job: jobs.Job, obj) -> None:
+    if obj is not None:
+        obj.neuvol.status = f"failed: {job.work.error}"
+
+
+class NEUVOL_OT_compress(bpy.types.Operator):
+    """Train a compact neural asset for the active neural volume (in a separate process)"""
+
+    bl_idname = "neuvol.compress"
+    bl_label = "Compress"
+    bl_options = {"REGISTER", "UNDO"}
+
+    ratio: bpy.props.FloatProperty(name="Ratio", default=0.0, min=0.0,
+                                   description="Target compression ratio; 0 = the object's setting")
+    time_limit: bpy.props.FloatProperty(name="Time Limit", default=0.0, min=0.0,
+                                        description="Training seconds; 0 = the object's setting")
+    max_bytes: bpy.props.IntProperty(name="Max Bytes", default=-1, min=-1,
+                                     description="Upper bound on the asset size; -1 = the object's setting, 0 = none")
+    device: bpy.props.EnumProperty(name="Device", default="OBJECT",
+                                   description="Where training runs; Object Setting = the object's Device",
+                                   items=[("OBJECT", "Object Setting", "The object's Device setting"),
+                                          ("auto", "Auto", "CUDA when the Training Python has it, else the CPU"),
+                                          ("cpu", "CPU", "Train on the CPU"), ("cuda", "CUDA", "Train on the GPU")])
+    wait: bpy.props.BoolProperty(name="Wait", default=True, options={"HIDDEN", "SKIP_SAVE"},
+                                 description="Block until the asset is saved (scripts); the Train button and "
+                                             "Repeat Last train in the background")
+
+    @classmethod
+    def poll(cls, context):
+        obj = active_neural_object(context)
+        if obj is None:
+            return False
+        why = not_editable(obj) or (f"{obj.name} is training already" if jobs.job_of(obj, "Training") else None)
+        if why:
+            cls.poll_message_set(why)
+            return False
+        return True
+
+    def _settings(self, obj):
+        s = obj.neuvol
+        return (self.ratio or s.ratio, self.time_limit or s.time_limit,
+                s.device if self.device == "OBJECT" else self.device,
+                s.max_bytes if self.max_bytes < 0 else self.max_bytes)
+
+    @reports_errors
+    def execute(self, context):
+        obj = active_neural_object(context)
+        job = training_job(obj, *self._settings(obj))
+        if self.wait:
+            self.report({"INFO"}, jobs.run_blocking(job))
+        else:
+            jobs.start(job)
+            jobs.watch(context)
+            self.report({"INFO"}, f"{obj.name}: training for up to {format_seconds(self._settings(obj)[1])}")
+        return {"FINISHED"}
+
+    def invoke(self, context, event):
+        self.wait = False
+        return self.execute(context)
+
+
+class NEUVOL_OT_cancel_compress(bpy.types.Operator):
+    """Stop training early; the best model so far is kept and saved"""
+
+    bl_idname = "neuvol.cancel_compress"
+    bl_label = "Cancel Training"
+
+    @classmethod
+    def poll(cls, context):
+        obj = active_neural_object(context)
+        return obj is not None and jobs.job_of(obj, "Training") is not None
+
+    def execute(self, context):
+        jobs.cancel(jobs.job_of(active_neural_object(context), "Training"))
+        return {"FINISHED"}
+
+
+CLASSES = (NEUVOL_OT_compress, NEUVOL_OT_cancel_compress)

@@ -1,0 +1,52 @@
+"""File › External Data entries for neural volumes: what Blender's Find Missing Files and Report
+Missing Files do for images and caches, for the assets and sources (`addon/scene/storage.py`)."""
+from __future__ import annotations
+
+import bpy
+
+from ..scene import storage
+
+
+class NEUVOL_OT_find_missing_files(bpy.types.Operator):
+    """Search a folder and its subfolders for the neural volumes' missing assets and sources, by file name"""
+
+    bl_idname = "neuvol.find_missing_files"
+    bl_label = "Find Missing Neural Volume Files"
+    bl_options = {"REGISTER", "UNDO"}
+
+    directory: bpy.props.StringProperty(name="Folder", subtype="DIR_PATH",
+                                        description="Folder searched (with its subfolders) for the missing files")
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        found, missing = storage.find_missing(bpy.path.abspath(self.directory))
+        self.report({"WARNING"} if missing else {"INFO"},
+                    f"Found {found} neural volume file(s)" + (f"; {missing} still missing" if missing else ""))
+        return {"FINISHED"}
+
+
+class NEUVOL_OT_report_missing_files(bpy.types.Operator):
+    """Report every neural volume asset and source file that cannot be found"""
+
+    bl_idname = "neuvol.report_missing_files"
+    bl_label = "Report Missing Neural Volume Files"
+
+    def execute(self, context):
+        missing = storage.missing_files()
+        for obj, prop, path in missing:
+            self.report({"WARNING"}, f"{obj.name}: {'asset' if prop == 'asset_path' else 'source'} {path} not found")
+        if not missing:
+            self.report({"INFO"}, "No neural volume file is missing")
+        return {"FINISHED"}
+
+
+def menu_external_data(self, context) -> None:
+    self.layout.separator()
+    self.layout.operator(NEUVOL_OT_find_missing_files.bl_idname)
+    self.layout.operator(NEUVOL_OT_report_missing_files.bl_idname)
+
+
+CLASSES = (NEUVOL_OT_find_missing_files, NEUVOL_OT_report_missing_files)

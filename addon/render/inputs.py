@@ -1,0 +1,71 @@
+"""From an object's Look settings and a Blender camera/view to the core renderer's inputs."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..scene.placement import box_to_world
+
+
+def tf_points(texture, resolution: int = 256) -> np.ndarray:
+    """(R, 5) control points [x, r, g, b, a] sampling the texture's color ramp at texel centres.
+
+    Sampling at (i + .5) / R reproduces the renderer's TF texture exactly, whatever the ramp's
+    interpolation mode (ease, B-spline, constant) or repeated positions.
+    """
+    ramp = texture.color_ramp
+    xs = (np.arange(resolution) + 0.5) / resolution
+    rows = np.empty((resolution, 5))
+    rows[:, 0] = xs
+    for i, x in enumerate(xs):
+        rows[i, 1:] = ramp.evaluate(float(x))
+    rows[:, 1:] = np.clip(rows[:, 1:], 0.0, 1.0)
+    return rows
+
+
+def transfer_function(obj):
+    from ...core.render.transfer import TransferFunction
+
+    s = obj.neuvol
+    if s.transfer_function is None or s.transfer_function.color_ramp is None:
+        points = np.array([[0.0, 0, 0, 0, 0], [1.0, 1, 1, 1, 1]])
+    else:
+        points = tf_points(s.transfer_function)
+    return TransferFunction(points, opacity_scale=s.density_scale, name=f"{obj.name} transfer function")
+
+
+def render_settings(obj, **overrides):
+    from ...core.render.cpu_renderer import RenderSettings
+
+    s = obj.neuvol
+    return RenderSettings(mode=s.mode, step=s.step_size, iso_value=s.iso_value, shading=s.shading, **overrides)
+
+
+def scene_camera(scene, depsgraph):
+    """core Camera for the scene camera at the scene's output resolution."""
+    from ...core.errors import NeuvolError
+    from ...core.render.camera import Camera
+
+    cam = scene.camera
+    if cam is None:
+        raise NeuvolError(f"scene {scene.name!r} has no camera")
+    r = scene.render
+    width = max(1, int(r.resolution_x * r.resolution_percentage / 100))
+    height = max(1, int(r.resolution_y * r.resolution_percentage / 100))
+    projection = cam.calc_matrix_camera(depsgraph, x=width, y=height, scale_x=r.pixel_aspect_x,
+                                        scale_y=r.pixel_aspect_y)
+    view = cam.matrix_world.normalized().inverted()
+    return Camera(np.array(view, dtype=np.float64), np.array(projection, dtype=np.float64), width, height)
+
+
+def view_camera(region, region_3d, scale: int = 1):
+    """core Camera for a 3D viewport region (what the overlay draws), optionally downscaled."""
+    from ...core.render.camera import Camera
+
+    width = max(1, -(-region.width // scale))
+    height = max(1, -(-region.height // scale))
+    return Camera(np.array(region_3d.view_matrix, dtype=np.float64),
+                  np.array(region_3d.window_matrix, dtype=np.float64), width, height)
+
+
+def object_box(obj) -> np.ndarray:
+    return box_to_world(obj.matrix_world)

@@ -1,0 +1,255 @@
+"""Final Render: Native Volume — the frame being rendered (or shown in the viewport) decoded just
+in time into a VDB that the object's native Volume object shows, so Cycles and EEVEE light it
+like any smoke cache. A farm node needs only the .blend and the asset.
+
+Decoded frames are kept in `neuvol_cache/<blend name>/` next to the .blend (the extension's
+cache folder while the file is unsaved, or where that folder cannot be written), named by a
+digest of the asset, the time and the resolution, so rendering a frame again reuses its file
+and a retrained asset never does. The folder stays under the scene's *Native Cache* size: the
+least recently used files go first, never the one in use.
+
+Density. The Volume object's local space is the asset's voxel space (one unit per asset voxel,
+whatever resolution is decoded) and its density is integrated in object space (`render.space`
+'OBJECT'), so the Principled Volume's Density is an extinction per voxel, and it is driven by the
+object's Density Scale: a voxel of normalised density d has optical depth d x Density Scale.
+The neural render gives that voxel an opacity α = tf(d).a x Density Scale per voxel step
+(docs/rendering.md), an optical depth −ln(1 − α) ≈ α for thin media: with the default linear
+ramp the two agree for smoke. Scaling the object changes neither.
+
+Blender 5.0 renders a VDB Volume object invisible in a scene without a World (Cycles; 4.2 does
+not), so a scene without one gets a black World, which renders as no World does.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+CACHE_FOLDER = "neuvol_cache"
+WORLD_NAME = "neuvol World"
+
+_digests: dict[int, tuple[object, str]] = {}
+
+
+def cache_folder() -> Path:
+    """Next to the .blend when it is saved and the folder is writable, else the file's own
+    cache folder in the extension's user directory."""
+    from ..package import cache_dir
+
+    if bpy.data.filepath:
+        blend = Path(bpy.path.abspath(bpy.data.filepath))
+        folder = blend.parent / CACHE_FOLDER / bpy.path.clean_name(blend.stem)
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            if os.access(folder, os.W_OK):
+                return folder
+        except OSError:
+            pass
+    return cache_dir("native")
+
+
+def _digest(asset) -> str:
+    cached = _digests.get(id(asset))
+    if cached is None or cached[0] is not asset:
+        cached = (asset, hashlib.sha1(asset.to_bytes()).hexdigest())
+        _digests[id(asset)] = cached
+    return cached[1]
+
+
+def frame_file(obj, asset, time: float | None, dims: tuple[int, int, int]) -> Path:
+    key = f"{_digest(asset)}|{dims}|{'still' if time is None else f'{time:.4f}'}"
+    name = f"{bpy.path.clean_name(obj.name)}_{hashlib.sha1(key.encode()).hexdigest()[:16]}.vdb"
+    return cache_folder() / name
+
+
+def voxel_index_to_local(dims: tuple[int, int, int], asset_dims: tuple[int, int, int]) -> np.ndarray:
+    """A decoded grid's transform into the asset's voxel space: voxel j's centre at (j + .5) N / D."""
+    scale = np.asarray(asset_dims, dtype=np.float64) / np.asarray(dims, dtype=np.float64)
+    m = np.eye(4)
+    m[:3, :3] = np.diag(scale)
+    m[:3, 3] = 0.5 * scale
+    return m
+
+
+def voxel_space_to_cube(asset_dims: tuple[int, int, int]) -> np.ndarray:
+    """The Volume object's matrix under its neural Empty: voxel space [0, N] onto the cube."""
+    from ..scene.placement import UNIT_TO_CUBE
+
+    return UNIT_TO_CUBE @ np.diag([*(1.0 / np.asarray(asset_dims, dtype=np.float64)), 1.0])
+
+
+def decode_dims(obj, asset) -> tuple[int, int, int]:
+    res = tuple(obj.neuvol.decode_resolution)
+    return res if all(res) else tuple(int(d) for d in asset.dims)
+
+
+def decode_frame(obj, asset, time: float | None, dims, path: Path, sampler=None) -> None:
+    """Write the asset at `time` to `path` (atomically: all or nothing)."""
+    from ...core.evaluation.to_files import write_decoded
+
+    write_decoded(asset, [(path, time)], dims, normalised=True,
+                  index_to_world=voxel_index_to_local(dims, asset.dims), sampler=sampler)
+
+
+def trim(folder: Path, limit_bytes: int, keep: set[Path]) -> int:
+    """Delete the least recently used VDBs until the folder holds at most `limit_bytes`; how many."""
+    files = []
+    for p in folder.glob("*.vdb"):
+        try:
+            st = p.stat()
+        except OSError:
+            continue
+        files.append((max(st.st_atime, st.st_mtime), st.st_size, p))
+    total = sum(size for _, size, _ in files)
+    removed = 0
+    for _, size, p in sorted(files):
+        if total <= limit_bytes:
+            break
+        if p in keep:
+            continue
+        try:
+            p.unlink()
+        except OSError:
+            continue
+        total -= size
+        removed += 1
+    return removed
+
+
+def ensure_world(scene) -> bool:
+    """Give a scene without a World a black one (see the module docstring); True when it did."""
+    if scene.world is not None:
+        return False
+    world = bpy.data.worlds.get(WORLD_NAME) or bpy.data.worlds.new(WORLD_NAME)
+    world.color = (0.0, 0.0, 0.0)
+    scene.world = world
+    from .renderer_cache import notice_once
+
+    notice_once(f"scene {scene.name!r} had no World: added a black one ({WORLD_NAME!r}), without which "
+                f"Blender 5.0 renders VDB volumes invisible")
+    return True
+
+
+def volume_material(obj):
+    """The object's decoded-volume material: a Principled Volume whose Density follows the
+    object's Density Scale (a driver with a plain expression, so it needs no Python on a farm)."""
+    from ..compat import node_material
+
+    name = f"{obj.name} decoded"
+    material = bpy.data.materials.get(name)
+    if material is None:
+        material = node_material(name)
+        nodes = material.node_tree.nodes
+        for node in list(nodes):
+            nodes.remove(node)
+        shader = nodes.new("ShaderNodeVolumePrincipled")
+        output = nodes.new("ShaderNodeOutputMaterial")
+        material.node_tree.links.new(shader.outputs["Volume"], output.inputs["Volume"])
+    shader = next(n for n in material.node_tree.nodes if n.bl_idname == "ShaderNodeVolumePrincipled")
+    density = shader.inputs["Density"]
+    path = f'nodes["{shader.name}"].inputs[{list(shader.inputs).index(density)}].default_value'
+    tree = material.node_tree
+    if tree.animation_data is None or not any(d.data_path == path for d in tree.animation_data.drivers):
+        fcurve = tree.driver_add(path)
+        var = fcurve.driver.variables.new()
+        var.name, var.type = "scale", "SINGLE_PROP"
+        var.targets[0].id_type = "OBJECT"
+        var.targets[0].data_path = "neuvol.density_scale"
+        fcurve.driver.type, fcurve.driver.expression = "SCRIPTED", "scale"
+    fcurve = next(d for d in tree.animation_data.drivers if d.data_path == path)
+    fcurve.driver.variables["scale"].targets[0].id = obj
+    return material
+
+
+def show_file(obj, path: str, asset_dims):
+    """The object's native Volume object (made on first use, or when the artist deleted it), now
+    reading `path`, in the asset's voxel space under the Empty, density per voxel."""
+    from mathutils import Matrix
+
+    from ..scene.objects import native_volume_object
+
+    stored = path
+    if bpy.data.filepath:
+        try:
+            stored = bpy.path.relpath(path)
+        except ValueError:  # another drive on Windows
+            pass
+    decoded = obj.neuvol.decoded
+    if decoded is None or decoded.type != "VOLUME" or not decoded.users_collection:
+        decoded = native_volume_object(bpy.context, f"{obj.name} decoded", stored, obj, in_unit_box=True)
+        obj.neuvol.decoded = decoded
+    if decoded.data.filepath != stored:
+        decoded.data.filepath = stored
+    decoded.matrix_basis = Matrix(voxel_space_to_cube(asset_dims).tolist())
+    decoded.data.render.space = "OBJECT"
+    material = volume_material(obj)
+    if material.name not in decoded.data.materials:
+        decoded.data.materials.clear()
+        decoded.data.materials.append(material)
+    sync_render_visibility(obj)
+    return decoded
+
+
+def sync_render_visibility(obj) -> None:
+    """The decoded Volume object renders when the object's Final Render is Native Volume, and
+    only then (else the neural render and it would both show)."""
+    decoded = obj.neuvol.decoded
+    if decoded is not None:
+        hidden = obj.neuvol.final_render != "native"
+        if decoded.hide_render != hidden:
+            decoded.hide_render = hidden
+
+
+def show_frame(scene, obj) -> Path:
+    """Decode (or reuse) the object's frame at the scene's current frame and show it."""
+    from ..scene.storage import load_object_asset
+    from .frame_sync import object_time
+    from .renderer_cache import point_sampler
+
+    asset = load_object_asset(obj)
+    time = object_time(obj, scene)
+    dims = decode_dims(obj, asset)
+    path = frame_file(obj, asset, time, dims)
+    if path.is_file():
+        os.utime(path)  # most recently used
+    else:
+        sampler = point_sampler(asset)
+        try:
+            decode_frame(obj, asset, time, dims, path, sampler)
+        finally:
+            sampler.close()
+    show_file(obj, str(path), asset.dims)
+    if obj.neuvol.decoded.data.is_sequence:
+        obj.neuvol.decoded.data.is_sequence = False
+    trim(path.parent, scene.neuvol.native_cache_mb * 2**20, {path})
+    return path
+
+
+def show_frames(scene, render: bool) -> int:
+    """Every native-volume object of the scene at its current frame (for a render: those the
+    rendered view layer shows); how many."""
+    from ..compat import openvdb_status
+    from .compositing import view_layer_of
+    from .final import NATIVE, neural_objects
+
+    if render:
+        objects = neural_objects(scene, view_layer_of(scene), NATIVE)
+    else:
+        from ..scene.storage import has_asset
+
+        objects = [o for o in scene.objects if getattr(o, "neuvol", None) is not None and o.neuvol.is_neural
+                   and o.neuvol.final_render == NATIVE and o.library is None and has_asset(o)]
+    if not objects:
+        return 0
+    ok, why = openvdb_status()
+    if not ok:
+        from ...core.errors import NeuvolError
+
+        raise NeuvolError(f"{why}: Final Render Native Volume writes .vdb files")
+    ensure_world(scene)
+    for obj in objects:
+        show_frame(scene, obj)
+    return len(objects)

@@ -1,0 +1,1 @@
+"""The sidebar panels of the 3D viewport's "Neural Volume" tab."""
