@@ -6,12 +6,12 @@ nothing heavy so `import neuvol.core` works outside Blender; `register()` pulls 
 
 
 def register() -> None:
-    from .addon import register as _register
+    from .addon import register as _register  # bpy: the add-on exists only inside Blender
 
     _register()
 
 
 def unregister() -> None:
-    from .addon import unregister as _unregister
+    from .addon import unregister as _unregister  # bpy: the add-on exists only inside Blender
 
     _unregister()

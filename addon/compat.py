@@ -17,6 +17,9 @@ from __future__ import annotations
 
 import bpy
 
+from ..core.errors import NeuvolError
+from ..core.volume.files import import_openvdb
+
 BLEND_RELATIVE: set[str] = (
     {"PATH_SUPPORTS_BLEND_RELATIVE"}
     if "is_path_supports_blend_relative" in bpy.types.Property.bl_rna.properties else set())
@@ -56,9 +59,6 @@ def openvdb_status() -> tuple[bool, str]:
     """(available, reason when not) for the OpenVDB module core's VDB reading and writing use."""
     global _openvdb
     if _openvdb is None:
-        from ..core.errors import NeuvolError
-        from ..core.volume.files import import_openvdb
-
         expose_bundled_modules()
         try:
             import_openvdb()

@@ -1,4 +1,5 @@
-"""Where the extension lives: its Python package name inside Blender and its directories.
+"""Where the extension lives: its Python package name inside Blender, its directories and its
+preferences.
 
 Inside Blender the package is `bl_ext.<repo>.neuvol`; as a pip install it is `neuvol`. Every
 lookup (preferences, user data, the training subprocess) derives from `__package__` so both work.
@@ -11,6 +12,8 @@ import tempfile
 import uuid
 from pathlib import Path
 
+import bpy
+
 ROOT_PACKAGE: str = __package__.rpartition(".")[0]
 ROOT_DIR: Path = Path(__file__).resolve().parent.parent
 
@@ -22,8 +25,6 @@ def user_dir(*parts: str) -> Path:
     installed as an extension (a plain `import neuvol; neuvol.register()`), there is none, so the
     system temp directory stands in.
     """
-    import bpy
-
     try:
         base = Path(bpy.utils.extension_path_user(ROOT_PACKAGE, create=True))
     except ValueError:
@@ -40,8 +41,6 @@ def cache_dir(*parts: str) -> Path:
     """A cache folder of the open .blend's own (hand-over files, preview and decoded VDBs, assets
     trained before the first save), so two files with a "fuel" object never share one: keyed by
     the .blend's path, or while it is unsaved by a token that each new or opened file renews."""
-    import bpy
-
     path = bpy.data.filepath
     if path:
         digest = hashlib.sha1(os.path.abspath(path).encode("utf-8")).hexdigest()[:10]
@@ -54,3 +53,9 @@ def cache_dir(*parts: str) -> Path:
 def renew_unsaved_key(*_args) -> None:
     """load_post: the next unsaved file gets cache folders of its own."""
     _unsaved[0] = uuid.uuid4().hex[:12]
+
+
+def preferences():
+    """The extension's preferences (addon/preferences.py), or None when it is not enabled."""
+    addon = bpy.context.preferences.addons.get(ROOT_PACKAGE)
+    return addon.preferences if addon is not None else None

@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import bpy
 
+from ..core import backends
+from ..core.util.choices import items
 from . import compat
 from .jobs import training_python
 from .package import ROOT_PACKAGE
+from .render import glsl_backend
 
 
 class NeuvolPreferences(bpy.types.AddonPreferences):
@@ -22,12 +25,7 @@ class NeuvolPreferences(bpy.types.AddonPreferences):
     render_device: bpy.props.EnumProperty(
         name="Render Device",
         description="Where the viewport preview, Render Neural Volume and Decode to Volume evaluate the network",
-        items=[("auto", "Auto", "CUDA when an NVIDIA GPU and cuda-python are available, else Blender's GPU "
-                                "module on a hardware GPU, else the CPU"),
-               ("cpu", "CPU", "Always the CPU renderer"),
-               ("cuda", "CUDA", "The CUDA ray marcher; an error when it is not available"),
-               ("gpu", "GPU", "GPU — Blender's GPU module, any vendor (OpenGL, Metal, Vulkan); decoding "
-                              "stays on the CPU")],
+        items=items(backends.device_choices(glsl_backend.BACKEND, checks=False)),
         default="auto",
     )
 
@@ -71,16 +69,6 @@ class NEUVOL_OT_check_training_python(bpy.types.Operator):
 
         bpy.app.timers.register(redraw_until_done, first_interval=0.5)
         return {"FINISHED"}
-
-
-def preferences() -> NeuvolPreferences | None:
-    addon = bpy.context.preferences.addons.get(ROOT_PACKAGE)
-    return addon.preferences if addon is not None else None
-
-
-def render_device() -> str:
-    prefs = preferences()
-    return prefs.render_device if prefs is not None else "auto"
 
 
 CLASSES = (NeuvolPreferences, NEUVOL_OT_check_training_python)

@@ -9,23 +9,29 @@ from __future__ import annotations
 
 import bpy
 
+from ..core.model.config import NetworkConfig
+from ..core.pipeline.rd_search import SEARCH_BITS, candidates, shortest_time_limit
+from ..core.render.cpu_renderer import MODES
+from ..core.train.settings import DEVICES
+from ..core.util.choices import items
+from ..core.volume.files import DTYPES
 from .compat import BLEND_RELATIVE
+from .render import viewport
+from .render.native_volume import show_frames, sync_render_visibility
+from .render.selection import FINAL_RENDERS, NATIVE, NEURAL
+from .reporting import notice_once
+from .scene.storage import sync_embedding
 
-DTYPES = [(d, d, f"{d} voxels") for d in ("uint8", "uint16", "int16", "float32", "float64")]
+DTYPE_ITEMS = [(d, d, f"{d} voxels") for d in DTYPES]
 
 
 def _embed_changed(self, context):
-    from .scene.storage import sync_embedding
-
     sync_embedding(self.id_data)
 
 
 def _final_render_changed(self, context):
-    from .render.native_volume import show_frames, sync_render_visibility
-    from .render.renderer_cache import notice_once
-
     sync_render_visibility(self.id_data)
-    if self.final_render == "native":
+    if self.final_render == NATIVE:
         try:
             show_frames(context.scene, render=False)
         except Exception as e:  # noqa: BLE001 - an update callback must not raise; say why once
@@ -33,16 +39,11 @@ def _final_render_changed(self, context):
 
 
 def _redraw(self, context):
-    from .render import viewport
-
     viewport.invalidate()
 
 
 def _latent_coding_items() -> list[tuple[str, str, str]]:
     """Auto, plain, and the rates the search tries (core/pipeline/rd_search.py), as --latent-bits values."""
-    from ..core.model.config import NetworkConfig
-    from ..core.pipeline.rd_search import SEARCH_BITS, candidates, shortest_time_limit
-
     shortest = shortest_time_limit(candidates(NetworkConfig().latent_features))  # the panel trains the default
     items = [("auto", "Auto", f"Search the coded bits per value and the feature count when the time allows "
                               f"(a Time Limit of {shortest:g} s or more), else 2 bits per value; sequences: plain"),
@@ -71,7 +72,7 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
                                                                   "'density', or the only float grid)")
     source_dims: bpy.props.IntVectorProperty(name="Dimensions", size=3, min=1, default=(1, 1, 1),
                                              description="Voxels in x, y, z")
-    source_dtype: bpy.props.EnumProperty(name="Type", items=DTYPES, default="uint8",
+    source_dtype: bpy.props.EnumProperty(name="Type", items=DTYPE_ITEMS, default="uint8",
                                          description="Voxel type of a .raw source")
     original: bpy.props.PointerProperty(name="Original", type=bpy.types.Object,
                                         description="Native Volume object showing the original")
@@ -91,9 +92,7 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
                                      description="Upper bound on the asset size; 0 = no bound")
     time_limit: bpy.props.FloatProperty(name="Time Limit", default=60.0, min=1.0, unit="TIME_ABSOLUTE",
                                         description="Training time in seconds")
-    device: bpy.props.EnumProperty(name="Device", default="auto", description="Where training runs",
-                                   items=[("auto", "Auto", "CUDA when the Training Python has it, else the CPU"),
-                                          ("cpu", "CPU", "Train on the CPU"), ("cuda", "CUDA", "Train on the GPU")])
+    device: bpy.props.EnumProperty(name="Device", default="auto", description="Where training runs", items=items(DEVICES))
     latent_coding: bpy.props.EnumProperty(
         name="Latent Coding", default="auto",
         description="How the latent grid is trained and stored (the CLI's --latent-bits)",
@@ -120,11 +119,9 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
     transfer_function: bpy.props.PointerProperty(name="Transfer Function", type=bpy.types.Texture,
                                                  description="Texture whose color ramp maps density to color and opacity",
                                                  update=_redraw)
-    mode: bpy.props.EnumProperty(name="Mode", default="dvr", update=_redraw,
+    mode: bpy.props.EnumProperty(name="Mode", default="dvr", update=_redraw, items=items(MODES),
                                  description="Direct volume rendering through the transfer function, or the "
-                                             "first surface at the iso value",
-                                 items=[("dvr", "DVR", "Direct volume rendering"),
-                                        ("iso", "Iso", "First iso-surface hit")])
+                                             "first surface at the iso value")
     density_scale: bpy.props.FloatProperty(name="Density Scale", default=1.0, min=0.0, soft_max=10.0,
                                            description="Multiplies the transfer function's opacity",
                                            update=_redraw)
@@ -139,12 +136,8 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
 
     # Decode/render outputs.
     final_render: bpy.props.EnumProperty(
-        name="Final Render", default="neural", update=_final_render_changed,
-        description="How renders (F12, animations, blender -b) show this volume",
-        items=[("neural", "Neural", "Ray-march the asset at every rendered frame and composite it into the render "
-                                    "by depth (fast; no shadows or light on the scene)"),
-               ("native", "Native Volume", "Decode each rendered frame into a VDB that a native Volume object "
-                                           "shows, so the render engine lights it (shadows, scattering)")])
+        name="Final Render", default=NEURAL, update=_final_render_changed, items=items(FINAL_RENDERS),
+        description="How renders (F12, animations, blender -b) show this volume")
     decode_resolution: bpy.props.IntVectorProperty(name="Resolution", size=3, min=0, default=(0, 0, 0),
                                                    description="Voxels of the decoded VDB; 0 = the source's")
 
@@ -161,11 +154,11 @@ class NeuvolSceneSettings(bpy.types.PropertyGroup):
 CLASSES = (NeuvolObjectSettings, NeuvolSceneSettings)
 
 
-def register_properties() -> None:
+def register() -> None:
     bpy.types.Object.neuvol = bpy.props.PointerProperty(type=NeuvolObjectSettings)
     bpy.types.Scene.neuvol = bpy.props.PointerProperty(type=NeuvolSceneSettings)
 
 
-def unregister_properties() -> None:
+def unregister() -> None:
     del bpy.types.Object.neuvol
     del bpy.types.Scene.neuvol

@@ -1,20 +1,30 @@
-"""Turning user mistakes into operator errors.
+"""Telling the user: operator errors and console notices.
 
 A `NeuvolError` (one line naming the file and the problem) becomes `self.report({'ERROR'}, ...)`
 and `{'CANCELLED'}`, which a script calling `bpy.ops.neuvol.*` receives as a RuntimeError with
-that message; anything else is a bug and keeps its traceback.
+that message; anything else is a bug and keeps its traceback. Notices that are not an operator's
+outcome (e.g. "rendering on the CPU (no NVIDIA driver ...)") go to the console, each text once
+per session, however many assets, frames and redraws meet it.
 """
 from __future__ import annotations
 
 import functools
+
+from ..core.errors import NeuvolError
+
+_said: set[str] = set()
+
+
+def notice_once(message: str) -> None:
+    if message not in _said:
+        _said.add(message)
+        print(f"neuvol: {message}")
 
 
 def reports_errors(method):
     """For execute(self, context) and invoke(self, context, event); Blender checks the arity."""
 
     def guarded(self, call):
-        from ..core.errors import NeuvolError
-
         try:
             return call()
         except NeuvolError as err:

@@ -49,7 +49,7 @@ def coders():
 
 def main() -> None:
     from neuvol.core.asset import section_coding
-    from neuvol.core.pipeline.compress import CompressSettings, compress
+    from neuvol.core import CompressSettings, compress
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--volume", default="bonsai")

@@ -51,7 +51,7 @@ def load_volume(path: Path):
 def run_fvsrn(volume, ratio: float, time_limit: float, options: dict) -> dict:
     """`options`: CompressSettings fields other than the defaults (FVSRN_METHODS)."""
     from neuvol.core.asset.format import load_asset_bytes
-    from neuvol.core.pipeline.compress import CompressSettings, compress
+    from neuvol.core import CompressSettings, compress
     from neuvol.core.evaluation.evaluator import decode
 
     start = time.perf_counter()

@@ -87,7 +87,7 @@ def main() -> int:
     from neuvol.addon.render.glsl_backend import GlslRenderer
     from neuvol.core.render.camera import Camera
     from neuvol.core.cli.render import box_centre_and_radius
-    from neuvol.core.pipeline.compress import CompressSettings, compress
+    from neuvol.core import CompressSettings, compress
     from neuvol.core.evaluation.evaluator import AssetField
     from neuvol.core.render.image_metrics import psnr
     from neuvol.core.render.cpu_renderer import RenderSettings, render

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from neuvol.core.pipeline.compress import CompressSettings, compress, compress_sequence
+from neuvol.core import CompressSettings, compress, compress_sequence
 from neuvol.core.model.config import NetworkConfig
 from neuvol.core.errors import NeuvolError
 from neuvol.core.evaluation.evaluator import decode

@@ -28,7 +28,8 @@ from neuvol.core.model.config import NetworkConfig  # noqa: E402
 from neuvol.core.train.cpu_step import FusedStep  # noqa: E402
 from neuvol.core.model.torch_fvsrn import FVSRN, trilinear_corners  # noqa: E402
 from neuvol.core.train.sampling import CellSampler, coarse_cells  # noqa: E402
-from neuvol.core.train.trainer import TrainSettings, reference_at, train  # noqa: E402
+from neuvol.core.train.settings import TrainSettings  # noqa: E402
+from neuvol.core.train.trainer import reference_at, train  # noqa: E402
 from neuvol.core.volume.files import read_volume  # noqa: E402
 from neuvol.core.train.working_set import TrainingFrames  # noqa: E402
 

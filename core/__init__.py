@@ -15,6 +15,7 @@ The Python API in one place::
 Training needs torch; everything else needs numpy (+ numba) only.
 """
 import os
+from importlib import import_module
 
 # OpenMP threads that spin while waiting collapse when another process holds a core: measured
 # here, 2-thread training fell from 280k to 20k samples/s with one core busy; passive waiting
@@ -25,7 +26,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 # must work where numba or torch is missing, or `core.volume.files`) does not load the rest.
 _EXPORTS = {
     "Asset": "asset.format", "load_asset": "asset.format", "load_asset_bytes": "asset.format",
-    "save_asset": "asset.format", "CompressResult": "pipeline.compress", "CompressSettings": "pipeline.compress",
+    "save_asset": "asset.format", "CompressResult": "pipeline.compress", "CompressSettings": "pipeline.settings",
     "compress": "pipeline.compress", "compress_sequence": "pipeline.compress", "NetworkConfig": "model.config",
     "NeuvolError": "errors", "AssetField": "evaluation.evaluator", "Evaluator": "evaluation.evaluator",
     "decode": "evaluation.evaluator", "Volume": "volume.volume", "VolumeSequence": "volume.sequence",
@@ -37,8 +38,6 @@ __all__ = sorted(_EXPORTS)
 def __getattr__(name: str):
     if name not in _EXPORTS:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    from importlib import import_module
-
     value = getattr(import_module(f".{_EXPORTS[name]}", __name__), name)
     globals()[name] = value
     return value

@@ -46,7 +46,8 @@ def assets(shared_data) -> list[bytes]:
     fuel's box (one grid section per keyframe and a `sequence` header)."""
     import torch
 
-    from neuvol.core.pipeline.compress import CompressSettings, build_asset, compress
+    from neuvol.core import CompressSettings, compress
+    from neuvol.core.pipeline.compress import build_asset
     from neuvol.core.model.config import NetworkConfig
     from neuvol.core.model.torch_fvsrn import FVSRN
     from neuvol.core.volume.files import read_volume

@@ -51,7 +51,7 @@ def no_gpu(monkeypatch):
 def test_registry_refuses_duplicates_and_lists_the_devices():
     assert backends.devices() == ("auto", "cpu", "cuda", "cuda-emulator")
     with pytest.raises(ValueError, match="registered already"):
-        backends.register(backends.Backend("cuda", lambda: (True, ""), FakeGpuSampler, FakeGpuSampler))
+        backends.register(backends.Backend("cuda", "CUDA", "a stand-in", lambda: (True, ""), FakeGpuSampler, FakeGpuSampler))
     with pytest.raises(NeuvolError, match="unknown device 'metal'; choose one of auto, cpu, cuda, cuda-emulator"):
         backends.choose("metal")
 

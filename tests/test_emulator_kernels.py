@@ -22,7 +22,7 @@ from neuvol.core.backends import cuda_emulator
 from neuvol.core.backends.cuda_frontend import GpuEvaluator, GpuRenderer
 from neuvol.core.render.camera import Camera
 from neuvol.core.cli.render import box_centre_and_radius
-from neuvol.core.pipeline.compress import CompressSettings, compress, compress_sequence
+from neuvol.core import CompressSettings, compress, compress_sequence
 from neuvol.core.model.config import NetworkConfig
 from neuvol.core.evaluation.evaluator import AssetField, Evaluator
 from neuvol.core.render.image_metrics import psnr

@@ -9,7 +9,8 @@ from neuvol.core.train import trainer
 from neuvol.core.model.config import NetworkConfig
 from neuvol.core.train.cpu_step import FusedStep
 from neuvol.core.model.torch_fvsrn import FVSRN
-from neuvol.core.train.trainer import TrainSettings, reference_at, train
+from neuvol.core.train.settings import TrainSettings
+from neuvol.core.train.trainer import reference_at, train
 
 CONFIGS = [
     NetworkConfig(latent_res=(6, 7, 5)),

@@ -8,8 +8,9 @@ import torch
 
 from neuvol.core.cpu_kernels import rate as rate_kernels
 from neuvol.core.asset.format import load_asset_bytes
-from neuvol.core.pipeline.compress import CompressSettings, compress
-from neuvol.core.train.latent_rate import LEVEL_WINDOW, LatentRate, RateSettings
+from neuvol.core import CompressSettings, compress
+from neuvol.core.train.latent_rate import LEVEL_WINDOW, LatentRate
+from neuvol.core.train.settings import RateSettings
 from neuvol.core.asset.section_coding import entropy_bits
 
 from neuvol.core.volume.volume import Volume

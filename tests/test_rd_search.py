@@ -13,7 +13,7 @@ from neuvol.core.model.config import NetworkConfig
 from neuvol.core.errors import NeuvolError
 from neuvol.core.pipeline.rd_search import (DEFAULT_BITS, FEATURE_CHOICES, FINALISTS, LONG, SEARCH_BITS, SEARCH_SHARE, Proxy,
                                    continued, search)
-from neuvol.core.train.trainer import TrainSettings
+from neuvol.core.train.settings import TrainSettings
 
 
 @dataclass
@@ -175,7 +175,8 @@ def test_given_features_are_kept():
 
 
 def test_a_network_without_a_grid_has_nothing_to_search():
-    from neuvol.core.pipeline.compress import CompressSettings, _choose_bits
+    from neuvol.core import CompressSettings
+    from neuvol.core.pipeline.compress import _choose_bits
 
     def fit(*_):
         raise AssertionError("no proxy should train")

@@ -17,7 +17,8 @@ from neuvol.core.errors import NeuvolError
 from neuvol.core.util.memory import parse_size
 from neuvol.core.evaluation.quality import sequence_quality
 from neuvol.core.volume.sequence import read_sequence, scan_sequence
-from neuvol.core.train.trainer import FrameTimes, TrainSettings, train
+from neuvol.core.train.settings import TrainSettings
+from neuvol.core.train.trainer import FrameTimes, train
 from neuvol.core.train.working_set import TrainingFrames, WorkingSet
 from support.cli import SMOKE
 

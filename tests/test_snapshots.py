@@ -6,7 +6,7 @@ import numpy as np
 
 from neuvol.core.asset.format import load_asset
 from neuvol.core.cli import main
-from neuvol.core.pipeline.compress import CompressSettings, compress
+from neuvol.core import CompressSettings, compress
 from neuvol.core.evaluation.evaluator import Evaluator
 from neuvol.core.train.snapshots import SnapshotWriter, snapshot_path
 from neuvol.core.volume.files import read_volume

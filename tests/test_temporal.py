@@ -7,9 +7,10 @@ import torch
 from neuvol.core.asset.format import load_asset_bytes
 from neuvol.core.pipeline.compress import build_asset, keyframe_times, training_frames
 from neuvol.core.model.config import NetworkConfig
-from neuvol.core.evaluation.evaluator import Evaluator, decode_normalised, time_weights
+from neuvol.core.evaluation.evaluator import Evaluator, decode_normalised
 from neuvol.core.model.torch_fvsrn import FVSRN
-from neuvol.core.train.trainer import FrameTimes, TrainSettings, train
+from neuvol.core.train.settings import TrainSettings
+from neuvol.core.train.trainer import FrameTimes, train
 from neuvol.core.volume.volume import Volume
 
 CFG = NetworkConfig(channels=16, hidden_layers=2, latent_features=16, latent_res=(4, 5, 3), time_encoding="latent")
@@ -96,7 +97,7 @@ def test_trainer_and_evaluator_put_a_time_at_the_same_place(encoding):
     a, w, tn = FrameTimes(times, keys).keys(encoding)
     ev = Evaluator(_asset(FVSRN(cfg, len(keys)), cfg, list(keys)))
     for i, t in enumerate(times):
-        ka, kb, wb, tt = time_weights(ev.asset, t)
+        ka, kb, wb, tt = ev.asset.time_weights(t)
         # the model blends key a and a + 1 with weight w; the evaluator keys a, b with weight wb
         assert (int(a[i]), int(a[i]) + 1) == (ka, kb)
         assert float(w[i]) == pytest.approx(wb, abs=1e-6) and float(tn[i]) == pytest.approx(tt, abs=1e-6)

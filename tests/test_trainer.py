@@ -6,9 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neuvol.core.pipeline.compress import CompressSettings, compress
+from neuvol.core import CompressSettings, compress
 from neuvol.core.model.config import NetworkConfig
-from neuvol.core.train.trainer import TrainSettings, train
+from neuvol.core.train.settings import TrainSettings
+from neuvol.core.train.trainer import train
 from neuvol.core.volume.files import read_volume
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))

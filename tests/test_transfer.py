@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from neuvol.core.errors import NeuvolError
-from neuvol.core.render.transfer import (TransferFunction, load_tf, lookup, max_alpha_over, preset_names,
+from neuvol.core.render.transfer import (TransferFunction, load_tf, lookup, max_alpha_over, presets,
                                   resolve_tf, save_tf)
 
 POINTS = [[0.0, 0, 0, 0, 0], [0.25, 0.5, 0.1, 0.2, 0.0], [0.6, 1, 0.5, 0, 0.3], [1.0, 1, 1, 1, 1]]
@@ -21,7 +21,7 @@ def test_json_round_trip(tmp_path):
 
 
 def test_presets_load_and_resolve_by_name():
-    names = preset_names()
+    names = presets()
     assert {"grayscale", "bone", "smoke", "fire"} <= set(names)
     for name in names:
         tf = resolve_tf(name)

@@ -9,19 +9,23 @@ Ctrl+Shift+Z after a job step over its result as over any other edit. When a fil
 reverted (`load_pre`) every job of the old file is cancelled: training still saves its best
 model into the asset file; the objects it would have updated are gone with the file.
 
-From scripts (and in background mode, where timers do not run) the operators call
-`run_blocking`, which drives the same job to the end before returning; from the UI they call
-`start` and return at once. Esc cancels a job only while the cursor is over the status bar or a
+Operators call `run`: from scripts (and in background mode, where timers do not run) it drives
+the job to the end before returning (`run_blocking`); from the UI it starts the job and returns
+at once (`start`). Esc cancels a job only while the cursor is over the status bar or a
 3D view's sidebar (`esc_cancels`), so Esc to stop playback or leave a menu never stops training.
 """
 from __future__ import annotations
 
+import atexit
+import traceback
 import uuid
 from dataclasses import dataclass, field
 from typing import Callable
 
 import bpy
 
+from ...core.errors import NeuvolError
+from ..scene.objects import active_neural_object
 from .worker import JobError
 
 INTERVAL = 0.25
@@ -62,8 +66,6 @@ def job_of(obj, kind: str | None = None) -> Job | None:
 def _complete(job: Job) -> str:
     """Close the job and apply its outcome; the report line, or NeuvolError for a failure. A job
     whose file was closed applies nothing to the file open now."""
-    from ...core.errors import NeuvolError
-
     JOBS.pop(job.id, None)
     job.work.close()
     if job.orphaned:
@@ -118,10 +120,22 @@ def start(job: Job) -> Job:
     return job
 
 
+def run(job: Job, operator, context, started: str | None = None) -> set[str]:
+    """An operator's job: to the end here when `operator.wait` (scripts, background mode), its
+    outcome reported by the operator; else in the background (Esc watches it) with `started`
+    reported now, when given."""
+    if operator.wait:
+        operator.report({"INFO"}, run_blocking(job))
+    else:
+        start(job)
+        watch(context)
+        if started:
+            operator.report({"INFO"}, started)
+    return {"FINISHED"}
+
+
 def tick() -> float | None:
     """Timer: poll every job, finish the ended ones, redraw what shows progress."""
-    from ...core.errors import NeuvolError
-
     for job in list(JOBS.values()):
         job.work.poll()
         if job.work.running:
@@ -132,8 +146,6 @@ def tick() -> float | None:
         except NeuvolError as err:
             message, kind = str(err), "INFO" if job.work.cancelled else "ERROR"
         except Exception as err:  # noqa: BLE001 - a bug in a finish must not stop the timer for every other job
-            import traceback
-
             traceback.print_exc()
             message, kind = f"{title}: failed: {' '.join(str(err).split()) or type(err).__name__}", "ERROR"
         if orphaned:
@@ -277,8 +289,6 @@ class NEUVOL_OT_watch_jobs(bpy.types.Operator):
             return {"CANCELLED"}
         if event.type == "ESC" and event.value == "PRESS" and esc_cancels(context.window.screen.areas,
                                                                             event.mouse_x, event.mouse_y):
-            from ..scene.objects import active_neural_object
-
             obj = active_neural_object(context)
             job = (job_of(obj) if obj is not None else None) or list(JOBS.values())[-1]
             cancel(job)
@@ -311,22 +321,15 @@ def draw_progress(layout, job: Job) -> None:
 
 
 CLASSES = (NEUVOL_OT_report, NEUVOL_OT_cancel_job, NEUVOL_OT_watch_jobs)
+HANDLERS = (("load_pre", cancel_all_on_load),)
 
 
 def register() -> None:
-    import atexit
-
-    if cancel_all_on_load not in bpy.app.handlers.load_pre:
-        bpy.app.handlers.load_pre.append(cancel_all_on_load)
     bpy.types.STATUSBAR_HT_header.append(draw_status)
     atexit.register(kill_all)  # quitting Blender must not leave training processes behind
 
 
 def unregister() -> None:
-    import atexit
-
     atexit.unregister(kill_all)
     bpy.types.STATUSBAR_HT_header.remove(draw_status)
-    if cancel_all_on_load in bpy.app.handlers.load_pre:
-        bpy.app.handlers.load_pre.remove(cancel_all_on_load)
     kill_all()

@@ -16,6 +16,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from ...core.errors import NeuvolError
+from ...core.volume.files import read_volume, write_volume
+from ...core.volume.sequence import FramePattern, find_frames, parse_frames
+from ..package import user_dir
 from ..scene.storage import resolve
 
 
@@ -32,8 +36,6 @@ class TrainingInput:
 
     def write_handover(self, should_stop: Callable[[], bool] = lambda: False) -> None:
         """Read each VDB with Blender's OpenVDB and write its `.npz` (worker thread; no bpy)."""
-        from ...core.volume.files import read_volume, write_volume
-
         for vdb, npz in self.handover:
             if should_stop():
                 return
@@ -44,9 +46,6 @@ class TrainingInput:
 def training_input(obj, folder: Path) -> TrainingInput:
     """The source of `obj` for a training process, with hand-over files planned in `folder`
     (main thread: reads the object's properties; a missing file or frame fails here)."""
-    from ...core.errors import NeuvolError
-    from ...core.volume.sequence import FramePattern, find_frames, parse_frames
-
     s = obj.neuvol
     if not s.source_path:
         raise NeuvolError(f"{obj.name}: no source volume to compress (import one first)")
@@ -84,3 +83,7 @@ def remove_stale(blends: Path, older_than_s: float = 86400.0) -> None:
                 shutil.rmtree(folder, ignore_errors=True)
         except OSError:
             pass
+
+
+def register() -> None:
+    remove_stale(user_dir("blends"))

@@ -2,9 +2,9 @@
 
 Training needs PyTorch, which Blender's Python usually lacks, and takes minutes; so it runs as
 `neuvol compress ... --progress jsonl` in the Training Python (`training_python.py`: which one,
-what it is handed, what it can do). That process prints one JSON object per line; a `stop` line
-on its stdin (or SIGINT/SIGTERM) makes it stop early, save the best model so far and still print
-its final "done" line. Nothing
+what it is handed, what it can do), started through `child_bootstrap.py`. That process reports
+the events of core/train/events.py, one JSON line each; a `stop` line on its stdin (or
+SIGINT/SIGTERM) makes it stop early, save the best model so far and still report `Done`. Nothing
 here imports bpy: the modal operator and the blocking `execute` both drive a `TrainingJob` by
 calling `poll()`.
 """
@@ -16,54 +16,26 @@ import queue
 import subprocess
 import threading
 import time
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from ...core.environment import Report
+from ...core.errors import NeuvolError
+from ...core.train.events import Done, Event, Phase, Progress, from_line
 from .worker import JobError
 
-# Runs a module of the package (the CLI, or core.environment for the check) in another Python,
-# with the package name bound to the extension's own directory, whatever that directory is called.
-# The child imports the package under the SAME dotted name it has in Blender
-# (bl_ext.<repo>.neuvol): numba's on-disk kernel cache next to the sources pickles references to
-# that module name, so a process that imported it as plain `neuvol` failed to load a cache
-# Blender had written ("No module named 'bl_ext'") — and shares it correctly this way.
-# `handed` maps top-level module names (numba, llvmlite) to the folder Blender imports them from
-# (the extension's bundled wheels): a finder placed after the child's own ones resolves exactly
-# those names there, so the child gets what it lacks and nothing else of Blender's environment.
-BOOTSTRAP = (
-    "import importlib.abc, importlib.machinery, importlib.util, json, runpy, sys, types\n"
-    "root, name, module, handed = sys.argv[1], sys.argv[2], sys.argv[3], json.loads(sys.argv[4])\n"
-    "class Handed(importlib.abc.MetaPathFinder):\n"
-    "    def find_spec(self, fullname, path=None, target=None):\n"
-    "        if path is None and fullname in handed:\n"
-    "            return importlib.machinery.PathFinder.find_spec(fullname, [handed[fullname]])\n"
-    "        return None\n"
-    "sys.meta_path.append(Handed())\n"
-    "parts = name.split('.')\n"
-    "for i in range(1, len(parts)):\n"
-    "    parent = '.'.join(parts[:i])\n"
-    "    if parent not in sys.modules:\n"
-    "        pkg = types.ModuleType(parent)\n"
-    "        pkg.__path__ = []\n"
-    "        sys.modules[parent] = pkg\n"
-    "spec = importlib.util.spec_from_file_location(name, root + '/__init__.py',"
-    " submodule_search_locations=[root])\n"
-    "package = importlib.util.module_from_spec(spec)\n"
-    "sys.modules[name] = package\n"
-    "spec.loader.exec_module(package)\n"
-    "sys.argv = ['neuvol'] + sys.argv[5:]\n"
-    "runpy.run_module(name + '.' + module, run_name='__main__', alter_sys=True)\n"
-)
-
+BOOTSTRAP = Path(__file__).with_name("child_bootstrap.py")
 
 SNAPSHOT_EVERY_S = 3.0  # how often training saves the network so far for the viewport (core/train/snapshots.py)
 
 
 def module_command(python: str, root: str | os.PathLike, module: str, args: list[str], package: str = "neuvol",
                    handed: dict[str, str] | None = None) -> list[str]:
-    """argv that runs `<package>.<module> ARGS` from the package directory `root` in `python`."""
-    return [python, "-c", BOOTSTRAP, str(Path(root).resolve()), package, module, json.dumps(handed or {}), *args]
+    """argv that runs `<package>.<module> ARGS` from the package directory `root` in `python`
+    (child_bootstrap.py says how)."""
+    return [python, str(BOOTSTRAP), str(Path(root).resolve()), package, module, json.dumps(handed or {}), *args]
 
 
 def cli_command(python: str, root: str | os.PathLike, args: list[str], package: str = "neuvol",
@@ -72,68 +44,20 @@ def cli_command(python: str, root: str | os.PathLike, args: list[str], package: 
     return module_command(python, root, "core.cli", args, package, handed)
 
 
-def compress_args(source: str, output: str, ratio: float, time_limit: float, device: str,
-                  max_bytes: int = 0, shape: tuple[int, int, int] | None = None, dtype: str = "",
-                  grid: str = "", frames: str = "", keyframe_every: int = 10, train_every: int = 1,
-                  snapshot_every: float = SNAPSHOT_EVERY_S, latent_bits: str = "auto") -> list[str]:
-    """CLI arguments for one compression run with JSON-lines progress.
-
-    The size target is `max_bytes` when it is set (> 0), else `ratio` (the CLI takes one of them).
-    `frames` (A-B[:STEP] text) makes `source` a frame pattern, trained as one sequence asset.
-    `latent_bits`: the CLI's --latent-bits (auto, plain or a number of bits), left to its default
-    when auto.
-    """
-    args = ["compress", source, "-o", output]
-    args += ["--max-bytes", str(int(max_bytes))] if max_bytes > 0 else ["--ratio", f"{ratio:g}"]
-    args += ["--time-limit", f"{time_limit:g}", "--device", device, "--progress", "jsonl"]
-    if snapshot_every > 0:
-        args += ["--snapshot-every", f"{snapshot_every:g}"]
-    if shape is not None:
-        args += ["--shape", *(str(int(n)) for n in shape)]
-    if dtype:
-        args += ["--dtype", dtype]
-    if grid:
-        args += ["--grid", grid]
-    if latent_bits != "auto":
-        args += ["--latent-bits", latent_bits]
-    if frames:
-        args += ["--frames", frames, "--keyframe-every", str(int(keyframe_every)),
-                 "--train-every", str(int(train_every))]
-    return args
-
-
-def parse_event(line: str) -> dict | None:
-    """The JSON event on one stdout line, or None for anything else (stray prints, blank lines)."""
-    line = line.strip()
-    if not line.startswith("{"):
-        return None
-    try:
-        event = json.loads(line)
-    except json.JSONDecodeError:
-        return None
-    return event if isinstance(event, dict) and "event" in event else None
-
-
-def format_progress(event: dict) -> str:
-    """One status line for a progress event: epoch, training frames of a sequence, PSNR (pooled
-    over those frames) and time left."""
-    parts = [f"epoch {event.get('epoch', 0)}/{event.get('epochs', 0)}"]
-    if int(event.get("frames", 1) or 1) > 1:
-        parts.append(f"{int(event['frames'])} training frames")
-    if event.get("psnr_db") is not None:
-        parts.append(f"{float(event['psnr_db']):.1f} dB")
-    if event.get("eta_s") is not None:
-        parts.append(f"ETA {format_seconds(float(event['eta_s']))}")
+def format_progress(p: Progress) -> str:
+    """One status line for an epoch: epoch, training frames of a sequence, PSNR (pooled over
+    those frames) and time left."""
+    parts = [f"epoch {p.epoch}/{p.epochs}"]
+    if p.frames > 1:
+        parts.append(f"{p.frames} training frames")
+    parts.append(f"{p.psnr_db:.1f} dB")
+    parts.append(f"ETA {format_seconds(p.eta_s)}")
     return " · ".join(parts)
 
 
-PHASES = {"scan": "reading the frames", "load": "loading", "search": "choosing the latent grid's bits per value and features",
-          "train": "training", "evaluate": "measuring quality", "save": "saving"}
-
-
-def format_phase(event: dict) -> str:
-    """The status line while the child does something other than an epoch (core/train/trainer.Phase)."""
-    return PHASES.get(str(event.get("phase")), str(event.get("phase", ""))) + "…"
+def format_phase(p: Phase) -> str:
+    """The status line while the process does something other than an epoch."""
+    return p.describe() + "…"
 
 
 def format_seconds(seconds: float) -> str:
@@ -162,8 +86,8 @@ class TrainingJob:
     cleanup: Callable[[], None] | None = None
     fraction: float = 0.0
     status: str = "starting"
-    last_progress: dict | None = None
-    result: dict | None = None
+    last_progress: Progress | None = None
+    result: Done | None = None
     error: str | None = None
     cancelled: bool = False
     _process: subprocess.Popen | None = field(default=None, repr=False)
@@ -184,16 +108,12 @@ class TrainingJob:
         return self
 
     def _prepare_then_launch(self) -> None:
-        from ...core.errors import NeuvolError
-
         try:
             self.prepare(lambda: self.cancelled)
         except NeuvolError as exc:
             self.error = str(exc)
             return
         except Exception as exc:  # noqa: BLE001 - a bug: reported as the job's failure, traceback kept on stderr
-            import traceback
-
             traceback.print_exc()
             self.error = f"preparing the training failed: {' '.join(str(exc).split()) or type(exc).__name__}"
             return
@@ -224,22 +144,22 @@ class TrainingJob:
     def running(self) -> bool:
         return self.result is None and self.error is None
 
-    def poll(self, on_event=None) -> list[dict]:
+    def poll(self, on_event=None) -> list[Event]:
         """Take in what the process printed since the last call; return the new events.
 
         on_event(job, event) runs after each event is applied, so it sees the job as of that event.
+        The job ends only once the process has exited and its output is read to the end, so a
+        slow reader on a busy machine never loses the final `Done`.
         """
-        exited = self._process is not None and self._process.poll() is not None
-        if exited:
-            for thread in self._threads:
-                thread.join(timeout=5)
+        exited = (self._process is not None and self._process.poll() is not None
+                  and not any(t.is_alive() for t in self._threads))
         events = []
         while True:
             try:
                 line = self._lines.get_nowait()
             except queue.Empty:
                 break
-            event = parse_event(line)
+            event = from_line(line)
             if event is not None:
                 events.append(event)
                 self._apply(event)
@@ -285,36 +205,35 @@ class TrainingJob:
             if self.cleanup is not None:
                 self.cleanup()
 
-    def wait(self, interval: float = 0.1, on_progress=None) -> dict:
-        """Block until done (the operator's `execute`); returns the "done" event or raises."""
+    def wait(self, interval: float = 0.1, on_progress=None) -> Done:
+        """Block until done (the operator's `execute`); returns the `Done` event or raises."""
         def progress_only(job, event):
-            if on_progress is not None and event.get("event") == "progress":
+            if on_progress is not None and isinstance(event, Progress):
                 on_progress(job)
 
         while self.running:
             self.poll(progress_only)
             if not self.running:
                 break
-            if self._process is not None:
+            if self._process is not None and self._process.poll() is None:
                 try:
                     self._process.wait(timeout=interval)
                 except subprocess.TimeoutExpired:
                     pass
-            else:
+            else:  # not started yet, or exited with output still being read
                 time.sleep(interval)
         if self.error is not None:
             raise JobError(self.error)
         return self.result
 
-    def _apply(self, event: dict) -> None:
-        kind = event.get("event")
-        if kind == "progress":
+    def _apply(self, event: Event) -> None:
+        if isinstance(event, Progress):
             self.last_progress = event
-            self.fraction = min(1.0, max(0.0, float(event.get("fraction", 0.0))))
+            self.fraction = min(1.0, max(0.0, float(event.fraction)))
             self.status = format_progress(event)
-        elif kind == "phase" and event.get("phase") != "train":  # training shows its epochs instead
+        elif isinstance(event, Phase) and event.phase != "train":  # training shows its epochs instead
             self.status = format_phase(event)
-        elif kind == "done":
+        elif isinstance(event, Done):
             self.result = event
             self.fraction = 1.0
             self.status = "done"
@@ -340,8 +259,6 @@ def check_python(python: str, root: str | os.PathLike, package: str = "neuvol",
     """What `python` can do, as it would train: core.environment's report, run in that
     interpreter with the modules it would be handed. Never raises for a broken interpreter: a
     Python that does not start or answer is a report whose problem says so."""
-    from ...core.environment import Report
-
     command = module_command(python, root, "core.environment", ["--json"], package, handed)
     try:
         done = subprocess.run(command, stdin=subprocess.DEVNULL, capture_output=True, text=True,

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import bpy
 
-from ..package import ROOT_DIR, ROOT_PACKAGE
+from ..package import ROOT_DIR, ROOT_PACKAGE, preferences
 from .training_process import check_python
 
 HANDED = ("numba", "llvmlite", "constriction")
@@ -40,8 +40,6 @@ _lock = threading.Lock()
 
 def interpreter() -> str:
     """The configured Training Python as an absolute path, else Blender's own interpreter."""
-    from ..preferences import preferences
-
     prefs = preferences()
     configured = bpy.path.abspath(prefs.python_path) if prefs is not None and prefs.python_path else ""
     return os.path.normpath(configured) if configured else sys.executable
@@ -104,8 +102,8 @@ def checking(python: str) -> bool:
     return thread is not None and thread.is_alive()
 
 
-def forget() -> None:
-    """Drop every answer (unregister), so a re-enabled extension asks again."""
+def unregister() -> None:
+    """Drop every answer, so a re-enabled extension asks again."""
     with _lock:
         _reports.clear()
         _retry.clear()

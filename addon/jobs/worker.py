@@ -15,6 +15,8 @@ import traceback
 from dataclasses import dataclass, field
 from typing import Callable
 
+from ...core.errors import NeuvolError
+
 
 class JobError(Exception):
     """A job failed; the message is the one line to show the user."""
@@ -45,8 +47,6 @@ class WorkerJob:
         return self
 
     def _run(self) -> None:
-        from ...core.errors import NeuvolError
-
         try:
             self.result = self.work(self)
         except Cancelled:

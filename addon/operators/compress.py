@@ -15,23 +15,44 @@ from pathlib import Path
 
 import bpy
 
+from ...core.cli.arguments import DEFAULT_TIME_ENCODING, compress_argv
+from ...core.errors import NeuvolError
+from ...core.model.config import NetworkConfig
+from ...core.pipeline.settings import CompressSettings
+from ...core.train.settings import DEVICES
+from ...core.util.choices import items
 from .. import jobs
 from ..jobs import training_python
 from ..jobs.training_input import TrainingInput, training_input
-from ..jobs.training_process import TrainingJob, cli_command, compress_args, format_seconds
+from ..jobs.training_process import SNAPSHOT_EVERY_S, TrainingJob, cli_command, format_seconds
 from ..package import ROOT_DIR, ROOT_PACKAGE, cache_dir
 from ..reporting import reports_errors
-from ..scene.objects import active_neural_object, not_editable
+from ..scene.objects import active_neural_object, is_neural, not_editable
 from ..scene.storage import asset_file, default_asset_path, forget_cached, has_asset, sync_embedding
 
 
-def training_args(obj, output: str, ratio: float, time_limit: float, device: str, max_bytes: int,
-                  folder: Path) -> tuple[TrainingInput, list[str]]:
+def object_settings(obj, ratio: float = 0.0, time_limit: float = 0.0, max_bytes: int = -1, epochs: int = 0,
+                    device: str = "") -> CompressSettings:
+    """What training `obj` asks for: its Compress settings, each overridden when given (ratio,
+    time limit > 0; max bytes >= 0, where 0 is no bound; a device). `epochs` > 0 trains that many
+    epochs instead of for the time limit (the same training on any machine, however busy)."""
+    s = obj.neuvol
+    max_bytes = s.max_bytes if max_bytes < 0 else max_bytes
+    sequence = bool(s.source_frames)
+    return CompressSettings(
+        ratio=None if max_bytes > 0 else (ratio or s.ratio), max_bytes=max_bytes if max_bytes > 0 else None,
+        network=NetworkConfig(time_encoding=DEFAULT_TIME_ENCODING if sequence else "none"),
+        epochs=epochs if epochs > 0 else None, time_limit=None if epochs > 0 else (time_limit or s.time_limit),
+        device=device or s.device, keyframe_every=s.keyframe_every if sequence else CompressSettings.keyframe_every,
+        train_every=s.train_every if sequence else CompressSettings.train_every,
+        latent_bits=s.latent_coding if s.latent_coding in ("auto", "plain") else float(s.latent_coding))
+
+
+def training_args(obj, output: str, settings: CompressSettings, folder: Path) -> tuple[TrainingInput, list[str]]:
     """The training source (hand-over files planned in `folder`) and the CLI arguments for it."""
     source = training_input(obj, folder)
-    args = compress_args(source.source, output, ratio, time_limit, device, max_bytes=max_bytes, shape=source.shape,
-                         dtype=source.dtype, frames=source.frames, keyframe_every=obj.neuvol.keyframe_every,
-                         train_every=obj.neuvol.train_every, latent_bits=obj.neuvol.latent_coding)
+    args = compress_argv(source.source, output, settings, sequence=bool(source.frames), frames=source.frames or None,
+                         shape=source.shape, dtype=source.dtype or None, snapshot_every=SNAPSHOT_EVERY_S)
     return source, args
 
 
@@ -39,21 +60,18 @@ def own_asset_path(obj) -> None:
     """Give `obj` an asset file no other object uses: a duplicate (Shift+D copies the properties)
     must not train over its original's asset."""
     mine = asset_file(obj)
-    if mine is None or any(o is not obj and getattr(o, "neuvol", None) is not None and o.neuvol.is_neural
-                           and asset_file(o) == mine for o in bpy.data.objects):
+    if mine is None or any(o is not obj and is_neural(o) and asset_file(o) == mine for o in bpy.data.objects):
         obj.neuvol.asset_path = default_asset_path(obj)
 
 
-def training_job(obj, ratio: float, time_limit: float, device: str, max_bytes: int) -> jobs.Job:
+def training_job(obj, settings: CompressSettings) -> jobs.Job:
     """The job that trains `obj`'s asset. Its work first checks the Training Python and writes the
     hand-over files (on a worker thread), then runs the CLI there."""
-    from ...core.errors import NeuvolError
-
     own_asset_path(obj)
     output = str(asset_file(obj))
     folder = Path(tempfile.mkdtemp(prefix=f"{bpy.path.clean_name(obj.name)}-", dir=cache_dir("training")))
     try:
-        source, args = training_args(obj, output, ratio, time_limit, device, max_bytes, folder)
+        source, args = training_args(obj, output, settings, folder)
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
         raise
@@ -81,16 +99,13 @@ def track(obj, work: TrainingJob) -> jobs.Job:
 def _trained(job: jobs.Job, obj, first_asset: bool) -> str:
     """Record the result on the object (stats, embedded copy); after its first asset the
     original is hidden in the viewport (not in renders: that is the artist's choice)."""
-    result = job.work.result
+    done = job.work.result
     if obj is None:
-        return f"training finished; the asset is saved in {result['output']} (its object is gone)"
+        return f"training finished; the asset is saved in {done.output} (its object is gone)"
     s = obj.neuvol
-    s.psnr_db = float(result.get("psnr_db", 0.0))
-    s.achieved_ratio = float(result.get("ratio", 0.0))
-    s.asset_bytes = int(result.get("asset_bytes", 0))
-    s.original_bytes = float(result.get("original_bytes", s.original_bytes))
-    s.train_seconds = float(result.get("train_seconds", 0.0))
-    frames = f" over {result['frames']} frames ({len(result.get('keyframes', []))} keyframes)" if result.get("frames") else ""
+    s.psnr_db, s.achieved_ratio, s.asset_bytes = done.psnr_db, done.ratio, done.asset_bytes
+    s.original_bytes, s.train_seconds = float(done.original_bytes), done.train_seconds
+    frames = f" over {done.frames} frames ({len(done.keyframes or [])} keyframes)" if done.frames else ""
     s.status = (f"{'stopped early' if job.work.cancelled else 'done'}: {s.psnr_db:.2f} dB{frames}, "
                 f"ratio {s.achieved_ratio:.1f}, {s.asset_bytes} bytes in {format_seconds(s.train_seconds)}")
     sync_embedding(obj)
@@ -119,11 +134,12 @@ class NEUVOL_OT_compress(bpy.types.Operator):
                                         description="Training seconds; 0 = the object's setting")
     max_bytes: bpy.props.IntProperty(name="Max Bytes", default=-1, min=-1,
                                      description="Upper bound on the asset size; -1 = the object's setting, 0 = none")
+    epochs: bpy.props.IntProperty(name="Epochs", default=0, min=0,
+                                  description="Train this many epochs instead of for the Time Limit (the same "
+                                              "training on any machine, however busy); 0 = the Time Limit")
     device: bpy.props.EnumProperty(name="Device", default="OBJECT",
                                    description="Where training runs; Object Setting = the object's Device",
-                                   items=[("OBJECT", "Object Setting", "The object's Device setting"),
-                                          ("auto", "Auto", "CUDA when the Training Python has it, else the CPU"),
-                                          ("cpu", "CPU", "Train on the CPU"), ("cuda", "CUDA", "Train on the GPU")])
+                                   items=[("OBJECT", "Object Setting", "The object's Device setting"), *items(DEVICES)])
     wait: bpy.props.BoolProperty(name="Wait", default=True, options={"HIDDEN", "SKIP_SAVE"},
                                  description="Block until the asset is saved (scripts); the Train button and "
                                              "Repeat Last train in the background")
@@ -139,23 +155,13 @@ class NEUVOL_OT_compress(bpy.types.Operator):
             return False
         return True
 
-    def _settings(self, obj):
-        s = obj.neuvol
-        return (self.ratio or s.ratio, self.time_limit or s.time_limit,
-                s.device if self.device == "OBJECT" else self.device,
-                s.max_bytes if self.max_bytes < 0 else self.max_bytes)
-
     @reports_errors
     def execute(self, context):
         obj = active_neural_object(context)
-        job = training_job(obj, *self._settings(obj))
-        if self.wait:
-            self.report({"INFO"}, jobs.run_blocking(job))
-        else:
-            jobs.start(job)
-            jobs.watch(context)
-            self.report({"INFO"}, f"{obj.name}: training for up to {format_seconds(self._settings(obj)[1])}")
-        return {"FINISHED"}
+        settings = object_settings(obj, self.ratio, self.time_limit, self.max_bytes, self.epochs,
+                                   "" if self.device == "OBJECT" else self.device)
+        length = (f"{settings.epochs} epochs" if settings.epochs else f"up to {format_seconds(settings.time_limit)}")
+        return jobs.run(training_job(obj, settings), self, context, started=f"{obj.name}: training for {length}")
 
     def invoke(self, context, event):
         self.wait = False

@@ -14,15 +14,17 @@ import os
 
 import bpy
 
+from ...core.errors import NeuvolError
+from ...core.volume.sequence import parse_pattern
 from .. import jobs
 from ..compat import BLEND_RELATIVE, openvdb_status
 from ..jobs.worker import WorkerJob
 from ..package import cache_dir
-from ..render.frame_sync import OFFSET_KEY, whole_frames
 from ..render.native_volume import ensure_world, show_file, voxel_index_to_local
 from ..render.renderer_cache import point_sampler
 from ..reporting import reports_errors
 from ..scene.objects import active_neural_object, not_editable, play_as_sequence
+from ..scene.scene_time import OFFSET_KEY, whole_frames
 from ..scene.sequences import plays_natively
 from ..scene.storage import has_asset, load_object_asset
 
@@ -39,9 +41,7 @@ def decoded_path(obj, sequence: bool = False) -> str:
 def decode_job(obj, dims: tuple[int, int, int], filepath: str) -> jobs.Job:
     """Decode `obj`'s asset into VDB file(s) on a worker thread, all files or none (Cancel stops it
     and writes nothing); the native Volume object is made or updated when it is done."""
-    from ...core.errors import NeuvolError
-    from ...core.evaluation.to_files import write_decoded
-    from ...core.volume.sequence import parse_pattern
+    from ...core.evaluation.to_files import write_decoded  # numba: loaded at the first decode, not at start-up
 
     asset = load_object_asset(obj)
     if len(asset.keyframes) > 1:
@@ -129,12 +129,7 @@ class NEUVOL_OT_decode_to_volume(bpy.types.Operator):
         dims = tuple(self.resolution) if all(self.resolution) else (
             tuple(obj.neuvol.decode_resolution) if all(obj.neuvol.decode_resolution) else tuple(asset.dims))
         job = decode_job(obj, dims, os.path.abspath(bpy.path.abspath(self.filepath)) if self.filepath else "")
-        if self.wait:
-            self.report({"INFO"}, jobs.run_blocking(job))
-        else:
-            jobs.start(job)
-            jobs.watch(context)
-        return {"FINISHED"}
+        return jobs.run(job, self, context)
 
 
 CLASSES = (NEUVOL_OT_decode_to_volume,)

@@ -50,3 +50,11 @@ def menu_external_data(self, context) -> None:
 
 
 CLASSES = (NEUVOL_OT_find_missing_files, NEUVOL_OT_report_missing_files)
+
+
+def register() -> None:
+    bpy.types.TOPBAR_MT_file_external_data.append(menu_external_data)
+
+
+def unregister() -> None:
+    bpy.types.TOPBAR_MT_file_external_data.remove(menu_external_data)

@@ -21,13 +21,19 @@ import bpy
 import numpy as np
 from bpy_extras.io_utils import ImportHelper
 
+from ...core.asset.format import load_asset
+from ...core.errors import NeuvolError
+from ...core.volume.files import DTYPES, parse_raw_name, read_volume, write_volume
+from ...core.volume.sequence import (files_pattern, find_frames, format_frames, is_sequence, parse_frames,
+                                     parse_pattern, scan_sequence, sibling_pattern)
+from ...core.volume.volume import Volume, normalised_to_world
 from .. import compat, jobs
 from ..jobs.worker import WorkerJob
 from ..package import cache_dir
-from ..properties import DTYPES
-from ..render.frame_sync import OFFSET_KEY
+from ..properties import DTYPE_ITEMS
 from ..reporting import reports_errors
 from ..scene.objects import create_neural_object, native_volume_object, play_as_sequence
+from ..scene.scene_time import OFFSET_KEY
 from ..scene.placement import fitted_index_to_world, unit_index_to_world
 from ..scene.sequences import (blender_frame_pattern, fluid_cache_pattern, fluid_cell_to_object, fluid_index_to_world,
                                neural_offset, plays_natively)
@@ -40,14 +46,12 @@ def _record_source(obj, path: str, volume, grid: str) -> None:
     s.source_grid = grid
     s.source_dims = volume.dims
     dtype = str(volume.data.dtype)
-    s.source_dtype = dtype if dtype in {d[0] for d in DTYPES} else "float32"
+    s.source_dtype = dtype if dtype in DTYPES else "float32"
     s.original_bytes = float(volume.nbytes)
 
 
 def _record_sequence(obj, pattern: str, box) -> None:
     """The source of a sequence: pattern, frames and what they weigh together (all frames)."""
-    from ...core.volume.sequence import format_frames, parse_pattern
-
     s = obj.neuvol
     set_path(obj, "source_path", parse_pattern(pattern).text())  # smoke_%04d.vdb -> smoke_####.vdb
     s.source_frames = format_frames(box.frames)
@@ -55,7 +59,7 @@ def _record_sequence(obj, pattern: str, box) -> None:
     s.source_grid = box.grid_name if pattern.lower().endswith(".vdb") else ""
     s.source_dims = box.dims
     dtype = str(box.dtype)
-    s.source_dtype = dtype if dtype in {d[0] for d in DTYPES} else "float32"
+    s.source_dtype = dtype if dtype in DTYPES else "float32"
     s.original_bytes = float(box.nbytes)
 
 
@@ -67,9 +71,6 @@ def _sequence_name(pattern: str) -> str:
 
 
 def _scan(pattern: str, frames: list[int] | None, progress=None, **read):
-    from ...core.errors import NeuvolError
-    from ...core.volume.sequence import scan_sequence
-
     box = scan_sequence(pattern, frames=frames, progress=progress, **read)
     if len(box.frames) < 2:
         raise NeuvolError(f"{pattern}: a sequence needs at least two frames, found {len(box.frames)}")
@@ -89,25 +90,12 @@ def scan_job(label: str, pattern: str, frames: list[int] | None, place, **read) 
     return jobs.Job("Importing", label, WorkerJob(work), finish=lambda job, _obj: place(job.work.result))
 
 
-def run(operator, context, job: jobs.Job) -> set[str]:
-    """Blocking for scripts (`wait`), in the background from the UI."""
-    if operator.wait:
-        operator.report({"INFO"}, jobs.run_blocking(job))
-    else:
-        jobs.start(job)
-        jobs.watch(context)
-    return {"FINISHED"}
-
-
 WAIT = dict(name="Wait", default=True, options={"HIDDEN", "SKIP_SAVE"},
             description="Block until a sequence is scanned (scripts); from the UI it is scanned in the background")
 
 
 def write_preview_vdb(volume, name: str) -> str:
     """The original as a VDB in the unit box, in the file's cache, for a native Volume object."""
-    from ...core.volume.files import write_volume
-    from ...core.volume.volume import Volume
-
     target = cache_dir("previews") / f"{bpy.path.clean_name(name)}_{volume.dims[0]}x{volume.dims[1]}x{volume.dims[2]}.vdb"
     data = np.asarray(volume.data, dtype=np.float32)
     write_volume(str(target), Volume(data, index_to_world=unit_index_to_world(volume.dims), grid_name="density"))
@@ -145,7 +133,7 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
                                                  "empty = every frame file")
     dims: bpy.props.IntVectorProperty(name="Dimensions", size=3, min=0, default=(0, 0, 0),
                                       description="Voxels in x, y, z of a .raw file; 0 = from the file name NAME_XxYxZ_DTYPE.raw")
-    dtype: bpy.props.EnumProperty(name="Type", items=[("auto", "From Name", "From the file name")] + DTYPES,
+    dtype: bpy.props.EnumProperty(name="Type", items=[("auto", "From Name", "From the file name")] + DTYPE_ITEMS,
                                   default="auto", description="Voxel type of a .raw file")
     grid: bpy.props.StringProperty(name="Grid", description="VDB grid to import; empty = the first")
     size: bpy.props.FloatProperty(name="Size", default=2.0, min=1e-6, unit="LENGTH",
@@ -160,8 +148,6 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
 
     def check(self, context):
         """File browser: prefill dims/type from a NAME_XxYxZ_DTYPE.raw name."""
-        from ...core.volume.files import parse_raw_name
-
         parsed = parse_raw_name(self.filepath) if self.filepath.lower().endswith(".raw") else None
         if parsed is None:
             return False
@@ -179,7 +165,7 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
             return {"FINISHED"}
         source = self._sequence_source(paths)
         if source is not None:
-            return run(self, context, self._sequence_job(context, *source))
+            return jobs.run(self._sequence_job(context, *source), self, context)
         obj = self._import_file(context, paths[0])
         self.report({"INFO"}, f"Imported {obj.name} ({obj.neuvol.source_dims[0]}x{obj.neuvol.source_dims[1]}x{obj.neuvol.source_dims[2]})")
         return {"FINISHED"}
@@ -194,9 +180,6 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
 
     def _sequence_source(self, paths: list[str]) -> tuple[str, list[int] | None] | None:
         """(pattern, frames or None for every file) when the choice is a sequence, else None."""
-        from ...core.errors import NeuvolError
-        from ...core.volume.sequence import files_pattern, find_frames, is_sequence, parse_frames, sibling_pattern
-
         frames = parse_frames(self.frames) if self.frames.strip() else None
         if len(paths) > 1:
             pattern, chosen = files_pattern(paths)
@@ -217,8 +200,6 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
         return None
 
     def _import_file(self, context, path: str):
-        from ...core.errors import NeuvolError
-
         if not os.path.isfile(path):
             raise NeuvolError(f"{path}: no such file")
         ext = Path(path).suffix.lower()
@@ -232,10 +213,6 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
         raise NeuvolError(f"{path}: unsupported file type {ext!r} (expected .raw, .npy, .vdb or .nvol)")
 
     def _sequence_job(self, context, pattern: str, frames: list[int] | None) -> jobs.Job:
-        from ...core.errors import NeuvolError
-        from ...core.volume.sequence import parse_pattern
-        from ...core.volume.volume import normalised_to_world
-
         ext = Path(pattern).suffix.lower()
         if ext not in (".raw", ".npy", ".vdb"):
             raise NeuvolError(f"{pattern}: a sequence is made of .raw, .npy or .vdb frames")
@@ -270,9 +247,6 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
                         dtype=None if not raw or self.dtype == "auto" else self.dtype)
 
     def _import_array(self, context, path, name):
-        from ...core.volume.files import read_volume
-        from ...core.volume.volume import Volume
-
         shape = tuple(self.dims) if all(self.dims) else None
         dtype = None if self.dtype == "auto" else self.dtype
         source = read_volume(path, shape=shape, dtype=dtype)
@@ -285,8 +259,6 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
         return obj
 
     def _import_vdb(self, context, path, name):
-        from ...core.volume.files import read_volume
-
         source = read_volume(path, grid=self.grid or None)
         obj = create_neural_object(context, name, source.normalised_to_world())
         _record_source(obj, path, source, source.grid_name)
@@ -297,8 +269,6 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
         return obj
 
     def _import_asset(self, context, path, name):
-        from ...core.asset.format import load_asset
-
         asset = load_asset(path)
         obj = create_neural_object(context, name, asset.normalised_to_world())
         set_path(obj, "asset_path", path)
@@ -306,8 +276,6 @@ class NEUVOL_OT_import_volume(bpy.types.Operator, ImportHelper):
         apply_asset_stats(obj, asset, os.path.getsize(path))
         frames = (asset.header.get("sequence") or {}).get("frames")
         if frames:
-            from ...core.volume.sequence import format_frames
-
             obj.neuvol.source_frames, obj.neuvol.source_frame_count = format_frames(frames), len(frames)
         return obj
 
@@ -332,9 +300,6 @@ class NEUVOL_OT_from_volume_object(bpy.types.Operator):
 
     @reports_errors
     def execute(self, context):
-        from ...core.errors import NeuvolError
-        from ...core.volume.files import read_volume
-
         original = context.active_object
         volume = original.data
         if volume.packed_file is not None or not volume.filepath:
@@ -343,7 +308,7 @@ class NEUVOL_OT_from_volume_object(bpy.types.Operator):
         volume.grids.load()
         grid = volume.grids[volume.grids.active_index].name if len(volume.grids) else ""
         if volume.is_sequence:
-            return run(self, context, self._sequence_job(original, path, grid))
+            return jobs.run(self._sequence_job(original, path, grid), self, context)
         source = read_volume(path, grid=grid or None)
         n2w = np.array(original.matrix_world) @ source.normalised_to_world()
         obj = create_neural_object(context, original.name + " neural", n2w)
@@ -353,8 +318,6 @@ class NEUVOL_OT_from_volume_object(bpy.types.Operator):
 
     def _sequence_job(self, original, path: str, grid: str) -> jobs.Job:
         """The files the native sequence plays, at the scene frames it plays them."""
-        from ...core.errors import NeuvolError
-
         volume = original.data
         pattern = blender_frame_pattern(path)
         if pattern is None or volume.frame_duration < 1:
@@ -366,8 +329,6 @@ class NEUVOL_OT_from_volume_object(bpy.types.Operator):
         loop = volume.sequence_mode if volume.sequence_mode in {"REPEAT", "PING_PONG"} else ""
 
         def place(box) -> str:
-            from ...core.errors import NeuvolError
-
             original = next((o for o in bpy.data.objects if o.session_uid == uid), None)
             if original is None:
                 raise NeuvolError(f"{pattern.text()}: its Volume object was deleted while the frames were read")
@@ -402,9 +363,6 @@ class NEUVOL_OT_from_fluid_domain(bpy.types.Operator):
 
     @reports_errors
     def execute(self, context):
-        from ...core.errors import NeuvolError
-        from ...core.volume.volume import normalised_to_world
-
         domain = context.active_object
         d = fluid_domain(domain)
         why = ("is not a gas domain (only smoke and fire have a density grid)" if d.domain_type != "GAS" else
@@ -425,8 +383,6 @@ class NEUVOL_OT_from_fluid_domain(bpy.types.Operator):
         uid, offset = domain.session_uid, float(-d.cache_frame_offset)  # the domain shows cache frame f - offset at f
 
         def place(box) -> str:
-            from ...core.errors import NeuvolError
-
             domain = next((o for o in bpy.data.objects if o.session_uid == uid), None)
             if domain is None:
                 raise NeuvolError(f"{pattern.text()}: its fluid domain was deleted while the frames were read")
@@ -437,7 +393,7 @@ class NEUVOL_OT_from_fluid_domain(bpy.types.Operator):
             obj.neuvol.original = domain
             return f"Imported {obj.name}: {len(box.frames)} cached frames ({obj.neuvol.source_frames})"
 
-        return run(self, context, scan_job(domain.name, pattern.text(), frames, place, grid="density"))
+        return jobs.run(scan_job(domain.name, pattern.text(), frames, place, grid="density"), self, context)
 
 
 def fluid_domain(obj):
@@ -463,3 +419,11 @@ CLASSES = (NEUVOL_OT_import_volume, NEUVOL_OT_from_volume_object, NEUVOL_OT_from
 
 def menu_import(self, context):
     self.layout.operator(NEUVOL_OT_import_volume.bl_idname, text="Neural Volume (.raw/.npy/.vdb/.nvol)")
+
+
+def register() -> None:
+    bpy.types.TOPBAR_MT_file_import.append(menu_import)
+
+
+def unregister() -> None:
+    bpy.types.TOPBAR_MT_file_import.remove(menu_import)

@@ -14,6 +14,10 @@ from pathlib import Path
 import bpy
 import numpy as np
 
+from ...core.errors import NeuvolError
+from ...core.render.transfer import TransferFunction, load_tf, presets as shipped_presets, save_tf
+from ..render import viewport
+from ..render.inputs import tf_points
 from ..scene.objects import active_neural_object, not_editable
 
 SUBDIR = "presets/neuvol_transfer_functions"
@@ -25,9 +29,7 @@ def user_folder(create: bool = False) -> Path:
 
 def presets() -> dict[str, Path]:
     """Name -> file: the shipped presets, then the artist's (which may shadow a shipped name)."""
-    from ...core.render.transfer import PRESET_DIR
-
-    found = {p.stem: p for p in sorted(PRESET_DIR.glob("*.json"))}
+    found = shipped_presets()
     folder = user_folder()
     if folder.is_dir():
         found.update({p.stem: p for p in sorted(folder.glob("*.json"))})
@@ -39,8 +41,6 @@ MAX_STOPS = 32  # a Blender color ramp holds at most 32 elements
 
 def _at_most(points: np.ndarray, n: int = MAX_STOPS) -> np.ndarray:
     """The curve resampled at n positions when it has more control points than a ramp can hold."""
-    from ...core.render.transfer import TransferFunction
-
     if len(points) <= n:
         return points
     xs = np.linspace(points[0][0], points[-1][0], n)
@@ -67,8 +67,6 @@ def apply_points(texture, points: np.ndarray) -> None:
 
 def _ramp_points(texture) -> np.ndarray:
     """A linear ramp's own control points (what a preset stores), else its 256-sample curve."""
-    from ..render.inputs import tf_points
-
     ramp = texture.color_ramp
     positions = [e.position for e in ramp.elements]
     if ramp.interpolation == "LINEAR" and len(set(positions)) == len(positions):
@@ -97,10 +95,6 @@ class NEUVOL_OT_tf_preset_apply(bpy.types.Operator):
         return True
 
     def execute(self, context):
-        from ...core.errors import NeuvolError
-        from ...core.render.transfer import load_tf
-        from ..render import viewport
-
         path = presets().get(self.name)
         if path is None:
             self.report({"ERROR"}, f"no transfer function preset named {self.name!r}")
@@ -133,16 +127,12 @@ class NEUVOL_OT_tf_preset_add(bpy.types.Operator):
         return context.window_manager.invoke_props_dialog(self)
 
     def execute(self, context):
-        from ...core.render.transfer import TransferFunction, save_tf
-
         name = re.sub(r"[^\w\- ]", "", self.name).strip()
         if not name:
             self.report({"ERROR"}, "a preset needs a name")
             return {"CANCELLED"}
         obj = active_neural_object(context)
         points = _ramp_points(obj.neuvol.transfer_function)
-        from ...core.errors import NeuvolError
-
         folder = user_folder(create=True)
         path = folder / f"{name}.json"
         try:

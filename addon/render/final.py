@@ -1,7 +1,7 @@
 """Neural volumes in every frame Blender renders: F12, Ctrl+F12, `blender -b scene.blend -f N`,
 `-a`, frame ranges, a farm node with nothing but the .blend and the asset.
 
-Each neural object renders one of two ways (`obj.neuvol.final_render`):
+Each neural object renders one of two ways (`obj.neuvol.final_render`, addon/render/selection.py):
 - "neural": at `render_pre` of every frame the object is rendered from the scene camera at that
   frame (the scene is evaluated at the frame first, so camera and object motion, sequence time
   with Frame Offset, camera switches by markers all hold), at the render's resolution,
@@ -12,10 +12,8 @@ Each neural object renders one of two ways (`obj.neuvol.final_render`):
   into a VDB that the object's native Volume object shows (`native_volume.py`), so Cycles and
   EEVEE light it like any smoke cache.
 
-Which objects: those the view layer renders, as Blender decides for its own objects: the
-object's camera icon (`hide_render`) and every collection above it in the view layer (not
-excluded, camera icon on, not Holdout or Indirect Only, which neural renders cannot honour),
-and not the object's own Holdout.
+Which objects: those the view layer renders, as Blender decides for its own objects
+(addon/render/selection.py).
 
 Threads: `blender -b` and scripts' `bpy.ops.render.render()` call the handlers on the main
 thread. An interactive render calls them on its render thread, where the scene must not be
@@ -30,9 +28,16 @@ import threading
 import bpy
 import numpy as np
 
-from . import compositing
-
-NEURAL, NATIVE = "neural", "native"
+from ...core.errors import NeuvolError
+from ...core.render.camera import Camera
+from ..reporting import notice_once
+from ..scene.scene_time import object_time
+from ..scene.storage import load_object_asset
+from . import compositing, native_volume
+from .images import store_image
+from .inputs import object_box, render_settings, scene_camera, transfer_function
+from .renderer_cache import asset_renderer, clear_purpose
+from .selection import NEURAL, final_objects, neural_objects
 # The depth a neural render is composited at: where its opacity first reaches 0.1 %, i.e. where the
 # volume starts. At the renderer's 0.1 thin smoke would count as far away and vanish behind any
 # wall; this way a surface inside a volume is seen through all of it instead of poking out.
@@ -41,35 +46,6 @@ MAIN_THREAD_WAIT_S = 60.0
 
 _saved: dict[str, compositing.Saved] = {}
 _layers: dict[str, dict[str, compositing.Layer]] = {}
-
-
-def renders_in(obj, view_layer) -> bool:
-    """Whether `view_layer` renders `obj` (see the module docstring for the rule)."""
-    if obj.hide_render or getattr(obj, "is_holdout", False):
-        return False
-
-    def walk(layer, path):
-        if layer.collection in obj.users_collection:
-            yield path + [layer]
-        for child in layer.children:
-            yield from walk(child, path + [layer])
-
-    for path in walk(view_layer.layer_collection, []):
-        if all(not (lc.exclude or lc.holdout or lc.indirect_only or lc.collection.hide_render) for lc in path[1:]):
-            return True
-    return False
-
-
-def neural_objects(scene, view_layer, how: str) -> list:
-    return [o for o in scene.objects
-            if getattr(o, "neuvol", None) is not None and o.neuvol.is_neural and o.neuvol.final_render == how
-            and _has_asset(o) and renders_in(o, view_layer)]
-
-
-def _has_asset(obj) -> bool:
-    from ..scene.storage import has_asset
-
-    return has_asset(obj)
 
 
 def render_window(scene) -> tuple[int, int, tuple[int, int, int, int], bool]:
@@ -90,8 +66,6 @@ def render_window(scene) -> tuple[int, int, tuple[int, int, int, int], bool]:
 def window_camera(camera, width: int, height: int, rect: tuple[int, int, int, int]):
     """The part `rect` (pixels, from the bottom left) of a width x height camera, as a camera of
     its own: the projection followed by the map of that window of NDC onto [-1, 1]."""
-    from ...core.render.camera import Camera
-
     x0, y0, x1, y1 = rect
     a = np.array([2 * x0 / width - 1, 2 * y0 / height - 1])
     b = np.array([2 * x1 / width - 1, 2 * y1 / height - 1])
@@ -105,11 +79,6 @@ class Shot:
     """One neural object at one frame: what its render needs, captured on the main thread."""
 
     def __init__(self, scene, obj, depsgraph, camera):
-        from ..scene.storage import load_object_asset
-        from .frame_sync import object_time
-        from .inputs import object_box, render_settings, transfer_function
-        from .renderer_cache import asset_renderer
-
         evaluated = obj.evaluated_get(depsgraph)
         self.name = obj.name
         self.asset = load_object_asset(obj)
@@ -123,8 +92,6 @@ class Shot:
 
 def _frame_camera(scene, depsgraph):
     """The scene camera at this frame, the full frame's size and the part Blender renders."""
-    from .inputs import scene_camera
-
     camera = scene_camera(scene, depsgraph)
     w, h, rect, crop = render_window(scene)
     return camera, (w, h, rect, crop), window_camera(camera, w, h, rect)
@@ -195,10 +162,7 @@ def prepare(scene) -> int:
     show in it (the view layer's rule is applied per frame: visibility can be animated). They
     must be in place before the render starts: a compositor or Z pass set up at a frame's
     render_pre is taken up one frame late. How many objects."""
-    from ..operators.render_image import store_image
-
-    objects = [o for o in scene.objects if getattr(o, "neuvol", None) is not None and o.neuvol.is_neural
-               and o.neuvol.final_render == NEURAL and _has_asset(o)]
+    objects = final_objects(scene, NEURAL)
     if not objects:
         return 0
     w, h, (x0, y0, x1, y1), crop = render_window(scene)
@@ -244,8 +208,6 @@ def render_neural(scene) -> int:
 def finish(scene) -> None:
     """After the last frame (or a cancel): our nodes and images go, the scene's compositor and
     passes are as they were, and the final renderers free their memory (GPU included)."""
-    from .renderer_cache import clear_purpose
-
     compositing.tear_down(scene, _saved.pop(scene.name, None))
     _layers.pop(scene.name, None)
     for image in list(bpy.data.images):
@@ -255,9 +217,6 @@ def finish(scene) -> None:
 
 
 def _report(e: Exception) -> None:
-    from ...core.errors import NeuvolError
-    from .renderer_cache import notice_once
-
     notice_once(f"neural volumes left out of the render: {e}" if isinstance(e, NeuvolError)
                 else f"neural volumes left out of the render: {type(e).__name__}: {e}")
 
@@ -272,8 +231,6 @@ def on_render_init(scene, *_args) -> None:
 
 @bpy.app.handlers.persistent
 def on_render_pre(scene, *_args) -> None:
-    from . import native_volume
-
     try:
         _on_main_thread(lambda: native_volume.show_frames(scene, render=True))
         render_neural(scene)

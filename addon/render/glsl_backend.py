@@ -3,7 +3,7 @@ module: shaders from glsl/ built per network shape (core/backends/glsl.py), the 
 grids and weights uploaded once, and a frame marched into offscreen textures, which the viewport
 overlay draws as they are (no read-back) and Render Neural Volume reads back, tile by tile.
 
-Registered as the "gpu" backend of core/backends (`register_backend`). Everything here runs on
+Registered as the "gpu" backend of core/backends (`BACKEND`, at `register()`). Everything here runs on
 Blender's main thread, where its GPU context is: the backend says so (`main_thread`), and the
 callers (the overlay's draw handler, the render operator) call it there.
 """
@@ -12,10 +12,15 @@ from __future__ import annotations
 import time as _time
 from dataclasses import dataclass
 
+import gpu
 import numpy as np
+from gpu_extras.batch import batch_for_shader
 
+from ...core import backends
 from ...core.backends import glsl
 from ...core.errors import BackendError, KernelCompileError
+from ...core.render.cpu_renderer import RenderResult, RenderSettings
+from ...core.render.frame_setup import check_box, empty_bricks, skip_distances
 
 TILE = 1024  # largest offscreen tile: one draw per tile keeps each under GPU watchdogs (Windows: 2 s)
 SOFTWARE = ("llvmpipe", "softpipe", "swiftshader", "swrast", "basic render", "software")
@@ -24,8 +29,6 @@ SOFTWARE = ("llvmpipe", "softpipe", "swiftshader", "swrast", "basic render", "so
 def _texture(size: tuple, fmt: str, data: np.ndarray | None = None):
     """A GPU texture; the GPU module's own failures (out of GPU memory, a size past its limits)
     become BackendError, which "auto" answers by rendering on the CPU."""
-    import gpu
-
     try:
         if data is None:
             return gpu.types.GPUTexture(size, format=fmt)
@@ -43,8 +46,6 @@ def _read(texture, h: int, w: int, channels: int) -> np.ndarray:
 
 
 def _quad(shader):
-    from gpu_extras.batch import batch_for_shader
-
     return batch_for_shader(shader, "TRI_STRIP", {"pos": ((-1, -1), (1, -1), (-1, 1), (1, 1))})
 
 
@@ -52,8 +53,6 @@ def gpu_status() -> tuple[bool, str]:
     """Whether Blender's GPU module can draw here (not in a background Blender without a GPU
     context), and which GPU it is."""
     try:
-        import gpu
-
         vendor, renderer = gpu.platform.vendor_get(), gpu.platform.renderer_get()
         _texture((1, 1), "RGBA32F")
     except Exception as exc:  # noqa: BLE001 - no GPU context raises a plain SystemError/RuntimeError
@@ -68,8 +67,6 @@ def auto_status() -> tuple[bool, str]:
     ok, why = gpu_status()
     if not ok:
         return ok, why
-    import gpu
-
     name = gpu.platform.renderer_get()
     if any(s in name.lower() for s in SOFTWARE):
         return False, f"Blender's GPU is the software rasteriser {name}: the CPU renderer is faster"
@@ -109,8 +106,6 @@ class GlslRenderer:
         self._latent, self._shaders, self._weights, self._net, self._frame = [], {}, None, None, {}
 
     def _weights_resource(self, v: glsl.GlslVariant):
-        import gpu
-
         if v.weights_in_ubo:
             if self._net is None:
                 self._net = gpu.types.GPUUniformBuf(glsl.net_ubo(self.asset))
@@ -124,8 +119,6 @@ class GlslRenderer:
         """The variant's shader, built once; a compile failure is a KernelCompileError with the
         compiler's log ("auto" falls back to the CPU with it, once)."""
         if v not in self._shaders:
-            import gpu
-
             info = gpu.types.GPUShaderCreateInfo()
             info.typedef_source(glsl.typedefs(v))
             info.uniform_buf(0, "FrameData", "frame")
@@ -151,10 +144,6 @@ class GlslRenderer:
 
     def _prepare(self, camera, tf, settings, box, time):
         """The shader and this frame's resources (uniform buffer contents without the tile)."""
-        from ...core.evaluation.evaluator import time_weights
-        from ...core.render.cpu_renderer import RenderSettings
-        from ...core.render.frame_setup import check_box, empty_bricks, skip_distances
-
         settings = settings if settings is not None else RenderSettings()
         settings.validate()
         if settings.gradient_method != "fd" and (settings.shading or settings.mode == "iso"):
@@ -165,7 +154,7 @@ class GlslRenderer:
         shader = self.shader(v)
         texture = tf.texture()
         skip = skip_distances(empty_bricks(self.asset.bricks, tf, settings, texture))
-        a, b, _, _ = time_weights(self.asset, time)
+        a, b, _, _ = self.asset.time_weights(time)
         frame = glsl.frame_ubo(v, self.asset, camera, tf, settings, box, time, skip)
         tf_tex = _texture((texture.shape[0],), "RGBA32F", texture)
         skip_tex = (_texture(skip.shape[::-1], "R32F", skip.astype(np.float32)) if skip is not None
@@ -173,8 +162,6 @@ class GlslRenderer:
         return v, shader, frame, (self._latent[a], self._latent[b], tf_tex, skip_tex)
 
     def _draw_tile(self, v, shader, frame: bytes, textures, x0: int, y0: int, w: int, h: int) -> Marched:
-        import gpu
-
         rgba = _texture((w, h), "RGBA32F")
         view = _texture((w, h), "R32F")
         window = _texture((w, h), "R32F")
@@ -206,10 +193,6 @@ class GlslRenderer:
     def render(self, camera, tf, settings=None, box_to_world=None, time: float | None = None):
         """RenderResult like core.render.cpu_renderer.render (premultiplied RGBA rows top-down, view depth,
         inf where nothing was reached), marched in tiles of at most TILE^2 and read back."""
-        import gpu
-
-        from ...core.render.cpu_renderer import RenderResult
-
         start = _time.perf_counter()
         w, h = camera.width, camera.height
         tile = min(TILE, gpu.capabilities.max_texture_size_get())
@@ -229,17 +212,17 @@ class GlslRenderer:
                             _time.perf_counter() - start, True)
 
 
-def register_backend() -> None:
-    """Make "gpu" a device of core/backends (after "cuda": "auto" takes CUDA first)."""
-    from ...core import backends
-
-    if "gpu" not in backends.devices():
-        backends.register(backends.Backend("gpu", gpu_status, None, GlslRenderer, main_thread=True,
-                                           auto_status=auto_status))
+BACKEND = backends.Backend(
+    "gpu", "GPU", "Blender's GPU module, any vendor (OpenGL, Metal, Vulkan); decoding stays on the CPU",
+    gpu_status, None, GlslRenderer, main_thread=True, auto_status=auto_status)
+"""After "cuda" in the registry: "auto" takes CUDA first."""
 
 
-def unregister_backend() -> None:
-    from ...core import backends
+def register() -> None:
+    if BACKEND.name not in backends.devices():
+        backends.register(BACKEND)
 
-    if "gpu" in backends.devices():
-        backends.unregister("gpu")
+
+def unregister() -> None:
+    if BACKEND.name in backends.devices():
+        backends.unregister(BACKEND.name)

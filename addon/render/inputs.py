@@ -3,6 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ...core.errors import NeuvolError
+from ...core.render.camera import Camera
+from ...core.render.cpu_renderer import RenderSettings
+from ...core.render.transfer import TransferFunction
 from ..scene.placement import box_to_world
 
 
@@ -23,8 +27,6 @@ def tf_points(texture, resolution: int = 256) -> np.ndarray:
 
 
 def transfer_function(obj):
-    from ...core.render.transfer import TransferFunction
-
     s = obj.neuvol
     if s.transfer_function is None or s.transfer_function.color_ramp is None:
         points = np.array([[0.0, 0, 0, 0, 0], [1.0, 1, 1, 1, 1]])
@@ -34,17 +36,12 @@ def transfer_function(obj):
 
 
 def render_settings(obj, **overrides):
-    from ...core.render.cpu_renderer import RenderSettings
-
     s = obj.neuvol
     return RenderSettings(mode=s.mode, step=s.step_size, iso_value=s.iso_value, shading=s.shading, **overrides)
 
 
 def scene_camera(scene, depsgraph):
     """core Camera for the scene camera at the scene's output resolution."""
-    from ...core.errors import NeuvolError
-    from ...core.render.camera import Camera
-
     cam = scene.camera
     if cam is None:
         raise NeuvolError(f"scene {scene.name!r} has no camera")
@@ -59,8 +56,6 @@ def scene_camera(scene, depsgraph):
 
 def view_camera(region, region_3d, scale: int = 1):
     """core Camera for a 3D viewport region (what the overlay draws), optionally downscaled."""
-    from ...core.render.camera import Camera
-
     width = max(1, -(-region.width // scale))
     height = max(1, -(-region.height // scale))
     return Camera(np.array(region_3d.view_matrix, dtype=np.float64),

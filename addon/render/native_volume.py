@@ -27,6 +27,19 @@ from pathlib import Path
 
 import bpy
 import numpy as np
+from mathutils import Matrix
+
+from ...core.errors import NeuvolError
+from ..compat import node_material, openvdb_status
+from ..package import cache_dir
+from ..reporting import notice_once
+from ..scene.objects import native_volume_object
+from ..scene.placement import UNIT_TO_CUBE
+from ..scene.scene_time import object_time
+from ..scene.storage import load_object_asset
+from .compositing import view_layer_of
+from .renderer_cache import point_sampler
+from .selection import NATIVE, final_objects, neural_objects
 
 CACHE_FOLDER = "neuvol_cache"
 WORLD_NAME = "neuvol World"
@@ -37,8 +50,6 @@ _digests: dict[int, tuple[object, str]] = {}
 def cache_folder() -> Path:
     """Next to the .blend when it is saved and the folder is writable, else the file's own
     cache folder in the extension's user directory."""
-    from ..package import cache_dir
-
     if bpy.data.filepath:
         blend = Path(bpy.path.abspath(bpy.data.filepath))
         folder = blend.parent / CACHE_FOLDER / bpy.path.clean_name(blend.stem)
@@ -76,8 +87,6 @@ def voxel_index_to_local(dims: tuple[int, int, int], asset_dims: tuple[int, int,
 
 def voxel_space_to_cube(asset_dims: tuple[int, int, int]) -> np.ndarray:
     """The Volume object's matrix under its neural Empty: voxel space [0, N] onto the cube."""
-    from ..scene.placement import UNIT_TO_CUBE
-
     return UNIT_TO_CUBE @ np.diag([*(1.0 / np.asarray(asset_dims, dtype=np.float64)), 1.0])
 
 
@@ -88,7 +97,7 @@ def decode_dims(obj, asset) -> tuple[int, int, int]:
 
 def decode_frame(obj, asset, time: float | None, dims, path: Path, sampler=None) -> None:
     """Write the asset at `time` to `path` (atomically: all or nothing)."""
-    from ...core.evaluation.to_files import write_decoded
+    from ...core.evaluation.to_files import write_decoded  # numba: loaded at the first decode, not at start-up
 
     write_decoded(asset, [(path, time)], dims, normalised=True,
                   index_to_world=voxel_index_to_local(dims, asset.dims), sampler=sampler)
@@ -126,8 +135,6 @@ def ensure_world(scene) -> bool:
     world = bpy.data.worlds.get(WORLD_NAME) or bpy.data.worlds.new(WORLD_NAME)
     world.color = (0.0, 0.0, 0.0)
     scene.world = world
-    from .renderer_cache import notice_once
-
     notice_once(f"scene {scene.name!r} had no World: added a black one ({WORLD_NAME!r}), without which "
                 f"Blender 5.0 renders VDB volumes invisible")
     return True
@@ -136,8 +143,6 @@ def ensure_world(scene) -> bool:
 def volume_material(obj):
     """The object's decoded-volume material: a Principled Volume whose Density follows the
     object's Density Scale (a driver with a plain expression, so it needs no Python on a farm)."""
-    from ..compat import node_material
-
     name = f"{obj.name} decoded"
     material = bpy.data.materials.get(name)
     if material is None:
@@ -167,10 +172,6 @@ def volume_material(obj):
 def show_file(obj, path: str, asset_dims):
     """The object's native Volume object (made on first use, or when the artist deleted it), now
     reading `path`, in the asset's voxel space under the Empty, density per voxel."""
-    from mathutils import Matrix
-
-    from ..scene.objects import native_volume_object
-
     stored = path
     if bpy.data.filepath:
         try:
@@ -205,10 +206,6 @@ def sync_render_visibility(obj) -> None:
 
 def show_frame(scene, obj) -> Path:
     """Decode (or reuse) the object's frame at the scene's current frame and show it."""
-    from ..scene.storage import load_object_asset
-    from .frame_sync import object_time
-    from .renderer_cache import point_sampler
-
     asset = load_object_asset(obj)
     time = object_time(obj, scene)
     dims = decode_dims(obj, asset)
@@ -231,23 +228,14 @@ def show_frame(scene, obj) -> Path:
 def show_frames(scene, render: bool) -> int:
     """Every native-volume object of the scene at its current frame (for a render: those the
     rendered view layer shows); how many."""
-    from ..compat import openvdb_status
-    from .compositing import view_layer_of
-    from .final import NATIVE, neural_objects
-
     if render:
         objects = neural_objects(scene, view_layer_of(scene), NATIVE)
     else:
-        from ..scene.storage import has_asset
-
-        objects = [o for o in scene.objects if getattr(o, "neuvol", None) is not None and o.neuvol.is_neural
-                   and o.neuvol.final_render == NATIVE and o.library is None and has_asset(o)]
+        objects = [o for o in final_objects(scene, NATIVE) if o.library is None]
     if not objects:
         return 0
     ok, why = openvdb_status()
     if not ok:
-        from ...core.errors import NeuvolError
-
         raise NeuvolError(f"{why}: Final Render Native Volume writes .vdb files")
     ensure_world(scene)
     for obj in objects:

@@ -5,24 +5,24 @@ Building one uploads the asset to the GPU (or sets up the CPU evaluator), which 
 must not repeat on every view change. The preview and the render operator get separate
 renderers so a long preview pass never holds up an F12-style render; each renderer serialises
 its own calls (several viewports preview one object from their worker threads). Device notices
-(e.g. "rendering on the CPU (no NVIDIA driver ...)") go to the console, each text once per
-session, however many assets and decodes meet it.
+go to the console once each (addon/reporting.py).
 """
 from __future__ import annotations
 
 import threading
 
-from ..preferences import render_device
+from ...core.backends import AssetRenderer, PointSampler
+from ..package import preferences
+from ..reporting import notice_once
 
 _renderers: dict[tuple[str, str, int], object] = {}
-_said: set[str] = set()
 MAX_KEPT = 8
 
 
-def notice_once(message: str) -> None:
-    if message not in _said:
-        _said.add(message)
-        print(f"neuvol: {message}")
+def render_device() -> str:
+    """The Render Device preference ("auto" while the extension's preferences are not there)."""
+    prefs = preferences()
+    return prefs.render_device if prefs is not None else "auto"
 
 
 def _release(renderers: list) -> None:
@@ -39,8 +39,6 @@ def _release(renderers: list) -> None:
 def asset_renderer(asset, purpose: str):
     """The renderer for `asset` ("preview", "render": Render Neural Volume, "final": the frames
     of a render), rebuilt when the asset or the preference changes."""
-    from ...core.backends import AssetRenderer
-
     device = render_device()
     key = (purpose, device, id(asset))
     r = _renderers.get(key)
@@ -54,8 +52,6 @@ def asset_renderer(asset, purpose: str):
 def point_sampler(asset):
     """The point sampler (decode) for the Render Device preference; built per decode, since a
     decode is one long call and not repeated per redraw. Close it after use."""
-    from ...core.backends import PointSampler
-
     return PointSampler(asset, render_device(), notify=notice_once)
 
 
@@ -69,3 +65,7 @@ def clear() -> None:
     evicted = list(_renderers.values())
     _renderers.clear()
     _release(evicted)
+
+
+def unregister() -> None:
+    clear()

@@ -13,7 +13,7 @@ restarts it coarse. Two ways to get the image, by the Render Device preference:
   responsive; the thread never touches bpy), progressively: a 1/8 resolution image first, then
   halving the scale while nothing changes, until the full resolution.
 
-While an object trains, the preview shows the training's latest snapshot (storage.preview_asset),
+While an object trains, the preview shows the training's latest snapshot (`preview_asset`),
 so the volume sharpens as the network learns. The timer that redraws while passes are due stops
 when none is, and previews no longer drawn (hidden objects, closed views) are dropped.
 """
@@ -22,13 +22,23 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import bpy
+import gpu
 import numpy as np
+from gpu_extras.batch import batch_for_shader
 
+from ...core.asset.format import load_asset_bytes
 from ...core.paths import GLSL_DIR
-from ..scene.storage import has_preview, preview_asset, preview_version
+from ...core.train.snapshots import snapshot_path
+from ..jobs import job_of
+from ..reporting import notice_once
+from ..scene.objects import is_neural
+from ..scene.scene_time import OFFSET_KEY, object_time
+from ..scene.storage import asset_file, asset_version, has_asset, load_object_asset
 from .inputs import object_box, render_settings, transfer_function, view_camera
+from .renderer_cache import asset_renderer
 
 SCALES = (8, 4, 2, 1)
 MOVING_SCALE = 2  # the GPU preview's scale while the view changes
@@ -38,6 +48,52 @@ FORGET_AFTER_S = 2.0  # a preview not drawn for this long is dropped
 _handle = None
 _previews: dict[tuple[int, int], "Preview"] = {}
 _generation = [0]  # bumped by invalidate(): Look settings changed
+
+
+_snapshots: dict[int, tuple[tuple, object]] = {}  # object session_uid -> (preview_version, Asset)
+
+
+def training_snapshot(obj) -> Path | None:
+    """The snapshot file (core/train/snapshots.py) of `obj`'s training in progress, when it has one."""
+    path = asset_file(obj) if job_of(obj, "Training") is not None else None
+    snap = snapshot_path(path) if path is not None else None
+    return snap if snap is not None and snap.is_file() else None
+
+
+def has_preview(obj) -> bool:
+    """Whether the viewport has something of `obj` to show: its asset or a training snapshot."""
+    return has_asset(obj) or training_snapshot(obj) is not None
+
+
+def preview_version(obj) -> tuple:
+    """asset_version of what the viewport shows (preview_asset)."""
+    snap = training_snapshot(obj)
+    if snap is not None:
+        try:
+            stat = snap.stat()
+            return ("snapshot", str(snap), stat.st_mtime_ns, stat.st_size)
+        except FileNotFoundError:  # training just finished and removed it
+            pass
+    return asset_version(obj)
+
+
+def preview_asset(obj):
+    """What the viewport shows of `obj`: the training's latest snapshot while it trains (the
+    volume sharpens as the network learns), else the asset."""
+    key = preview_version(obj)
+    if key[0] != "snapshot":
+        return load_object_asset(obj)
+    cached = _snapshots.get(obj.session_uid)
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    try:
+        asset = load_asset_bytes(Path(key[1]).read_bytes(), name=key[1])
+    except FileNotFoundError:
+        return load_object_asset(obj)
+    _snapshots.clear()  # one training's snapshot per object is plenty; a finished one is garbage
+    _snapshots[obj.session_uid] = (key, asset)
+    return asset
+
 
 
 @dataclass
@@ -81,8 +137,6 @@ class Preview:
         try:
             result = job(lambda: not cancel.is_set())
         except Exception as e:  # noqa: BLE001 - on a worker thread nobody else would see it
-            from .renderer_cache import notice_once
-
             notice_once(f"viewport preview failed: {e}")
             self.level = len(SCALES)  # no more passes until the view or the object changes
             return
@@ -104,8 +158,6 @@ class Preview:
         scale = 1 if now - self.changed_at >= SETTLE_S else MOVING_SCALE
         if self.marched is not None and self.marched_scale == scale:
             return True
-        from .frame_sync import object_time
-
         marched = renderer.march(view_camera(region, region_3d, scale), transfer_function(obj), render_settings(obj),
                                  object_box(obj), object_time(obj, asset=renderer.asset))
         if marched is None:
@@ -126,8 +178,6 @@ def _ramp_key(obj) -> tuple:
 
 def view_key(region, region_3d, obj) -> tuple:
     """Everything the preview image depends on: when any of it changes, the preview restarts."""
-    from .frame_sync import OFFSET_KEY
-
     s = obj.neuvol
     return (region.width, region.height, tuple(map(tuple, region_3d.view_matrix)),
             tuple(map(tuple, region_3d.window_matrix)), tuple(map(tuple, obj.matrix_world)), _generation[0],
@@ -137,9 +187,6 @@ def view_key(region, region_3d, obj) -> tuple:
 
 def make_render_job(obj, region, region_3d):
     """Everything bpy-side is read now; the returned job(scale) -> job(keep_going) runs anywhere."""
-    from .frame_sync import object_time
-    from .renderer_cache import asset_renderer
-
     asset = preview_asset(obj)
     tf = transfer_function(obj)
     box = object_box(obj)
@@ -164,8 +211,6 @@ _shader_failed: list[str] = []
 def preview_shader():
     """The depth-tested preview shader (glsl/preview.*), built once."""
     if not _shader:
-        import gpu
-
         info = gpu.types.GPUShaderCreateInfo()
         interface = gpu.types.GPUStageInterfaceInfo("neuvol_preview")
         interface.smooth("VEC2", "uv")
@@ -195,8 +240,6 @@ def window_depth(depth: np.ndarray, projection) -> np.ndarray:
 
 
 def _textures(rgba: np.ndarray, depth: np.ndarray, projection):
-    import gpu
-
     h, w = rgba.shape[:2]
     colour = np.ascontiguousarray(rgba[::-1], dtype=np.float32).ravel()
     z = np.ascontiguousarray(window_depth(depth, projection)[::-1]).ravel()
@@ -208,9 +251,6 @@ def draw_preview(rgba: np.ndarray, depth: np.ndarray, projection, textures=()) -
     """Draw a (h, w, 4) premultiplied image with its view depth over the whole framebuffer region,
     depth-tested against what is drawn there (`projection`: the view's window matrix). Returns
     the GPU textures, for reuse while the image and view are unchanged."""
-    import gpu
-    from gpu_extras.batch import batch_for_shader
-
     textures = textures or _textures(rgba, depth, projection)
     shader = preview_shader()
     batch = batch_for_shader(shader, "TRI_STRIP", {"pos": ((-1, -1), (1, -1), (-1, 1), (1, 1))})
@@ -232,15 +272,12 @@ _stopped: dict[int, tuple] = {}  # object session_uid -> the asset version whose
 def draw_callback() -> None:
     """Draws must never raise (and may not write to data-blocks): a failing object's preview is
     stopped until its asset changes, a failing shader stops every preview, each said once."""
-    from .renderer_cache import asset_renderer, notice_once
-
     context = bpy.context
     region, region_3d = context.region, context.region_data
     if region is None or region_3d is None or _shader_failed:
         return
     for obj in context.visible_objects:
-        s = getattr(obj, "neuvol", None)
-        if s is None or not s.is_neural or not s.show_overlay or not has_preview(obj):
+        if not is_neural(obj) or not obj.neuvol.show_overlay or not has_preview(obj):
             continue
         if _stopped.get(obj.session_uid) == preview_version(obj):
             continue
@@ -312,13 +349,13 @@ def invalidate() -> None:
     _generation[0] += 1
 
 
-def register_overlay() -> None:
+def register() -> None:
     global _handle
     if _handle is None:
         _handle = bpy.types.SpaceView3D.draw_handler_add(draw_callback, (), "WINDOW", "POST_VIEW")
 
 
-def unregister_overlay() -> None:
+def unregister() -> None:
     global _handle
     if _handle is not None:
         bpy.types.SpaceView3D.draw_handler_remove(_handle, "WINDOW")

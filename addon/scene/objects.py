@@ -1,5 +1,6 @@
-"""Creating the Blender objects of a neural volume: the Empty that carries it, the native Volume
-objects that show the original and the decoded grid, and its transfer-function texture."""
+"""The Blender objects of a neural volume: which objects are one (`is_neural`), and creating the
+Empty that carries it, the native Volume objects that show the original and the decoded grid,
+and its transfer-function texture."""
 from __future__ import annotations
 
 import bpy
@@ -7,6 +8,14 @@ import numpy as np
 from mathutils import Matrix
 
 from .placement import UNIT_TO_CUBE, object_matrix
+from .sequences import native_timing
+
+
+def is_neural(obj) -> bool:
+    """Whether `obj` carries a neural volume (an Empty whose `neuvol.is_neural` is set; objects of
+    a file opened without the extension have no `neuvol` at all)."""
+    settings = getattr(obj, "neuvol", None)
+    return settings is not None and settings.is_neural
 
 
 def link(context, obj) -> None:
@@ -65,8 +74,6 @@ def native_volume_object(context, name: str, vdb_path: str, parent, in_unit_box:
 def play_as_sequence(volume, first: int, last: int, offset: float) -> None:
     """Make a native Volume play the files first..last of its filepath's sequence the way a neural
     object with this neuvol_frame_offset plays its source frames (Extend: the ends hold)."""
-    from .sequences import native_timing
-
     volume.is_sequence = True
     volume.frame_start, volume.frame_offset, volume.frame_duration = native_timing(first, last, offset)
     volume.sequence_mode = "EXTEND"
@@ -75,7 +82,7 @@ def play_as_sequence(volume, first: int, last: int, offset: float) -> None:
 def active_neural_object(context):
     """The active object if it is a neural volume (its children are accepted too)."""
     obj = context.active_object
-    while obj is not None and not obj.neuvol.is_neural:
+    while obj is not None and not is_neural(obj):
         obj = obj.parent
     return obj
 

@@ -29,20 +29,15 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
-from typing import TYPE_CHECKING
-
 import numpy as np
 
-if TYPE_CHECKING:  # core loads when an operator runs, not when the add-on registers
-    from ...core.volume.sequence import FramePattern
+from ...core.volume.sequence import FramePattern
 
 FLUID_DATA = ("data", "fluid_data_", ".vdb")
 
 
 def blender_frame_pattern(path: str) -> FramePattern | None:
     """The pattern Blender plays a Volume sequence by: the digits right before the extension."""
-    from ...core.volume.sequence import FramePattern
-
     p = Path(path)
     m = re.search(r"\d+$", p.stem)
     if m is None:
@@ -70,8 +65,6 @@ def native_timing(first: int, last: int, offset: float) -> tuple[int, int, int]:
 
 def fluid_cache_pattern(folder: str) -> FramePattern | None:
     """The density files of a fluid cache folder (or of its data/ folder), if it holds any."""
-    from ...core.volume.sequence import FramePattern
-
     sub, prefix, ext = FLUID_DATA
     base = Path(folder)
     for data in (base / sub, base):

@@ -25,6 +25,7 @@ file's own cache folder; the first save moves them next to the .blend.
 """
 from __future__ import annotations
 
+import fnmatch
 import os
 import shutil
 import zlib
@@ -32,31 +33,25 @@ from pathlib import Path
 
 import bpy
 
-from ..package import cache_dir
+from ...core.asset.format import load_asset_bytes
+from ...core.errors import NeuvolError
+from ...core.volume.sequence import is_sequence, parse_pattern
+from ..package import cache_dir, renew_unsaved_key
+from .objects import is_neural
 
 EMBED_KEY = "neuvol_asset"
 PATHS_KEY = "neuvol_paths"
 PATH_PROPS = ("asset_path", "source_path")
 
 _cache: dict[int, tuple[tuple, object]] = {}
-_snapshots: dict[int, tuple[tuple, object]] = {}  # object session_uid -> (preview_version, Asset)
 
 
 # ---------------------------------------------------------------------------------- paths
 
 
-def _is_pattern(text: str) -> bool:
-    from ...core.volume.sequence import is_sequence
-
-    return is_sequence(text)
-
-
 def _exists(path: Path, text: str) -> bool:
-    if not _is_pattern(text):
+    if not is_sequence(text):
         return path.exists()
-    from ...core.errors import NeuvolError
-    from ...core.volume.sequence import parse_pattern
-
     try:
         return bool(parse_pattern(path).matches())
     except NeuvolError:
@@ -115,8 +110,7 @@ def _rebase(obj, old_dir: str, new_dir: str) -> None:
 
 
 def _local_neural_objects():
-    return [o for o in bpy.data.objects if o.library is None and getattr(o, "neuvol", None) is not None
-            and o.neuvol.is_neural]
+    return [o for o in bpy.data.objects if o.library is None and is_neural(o)]
 
 
 def asset_file(obj) -> Path | None:
@@ -185,9 +179,6 @@ def load_object_asset(obj):
     The file wins so that retraining or editing the file shows at once; the embedded copy is what
     makes a .blend that travelled without its files still work.
     """
-    from ...core.asset.format import load_asset_bytes
-    from ...core.errors import NeuvolError
-
     key = asset_version(obj)
     cached = _cache.get(obj.session_uid)
     if cached is not None and cached[0] == key:
@@ -202,53 +193,6 @@ def load_object_asset(obj):
         where = f" ({path} does not exist)" if path is not None else ""
         raise NeuvolError(f"{obj.name}: no compressed asset yet{where}; run Compress first")
     _cache[obj.session_uid] = (key, asset)
-    return asset
-
-
-def training_snapshot(obj) -> Path | None:
-    """The snapshot file (core/train/snapshots.py) of `obj`'s training in progress, when it has one."""
-    from ...core.train.snapshots import snapshot_path
-    from ..jobs import job_of
-
-    path = asset_file(obj) if job_of(obj, "Training") is not None else None
-    snap = snapshot_path(path) if path is not None else None
-    return snap if snap is not None and snap.is_file() else None
-
-
-def has_preview(obj) -> bool:
-    """Whether the viewport has something of `obj` to show: its asset or a training snapshot."""
-    return has_asset(obj) or training_snapshot(obj) is not None
-
-
-def preview_version(obj) -> tuple:
-    """asset_version of what the viewport shows (preview_asset)."""
-    snap = training_snapshot(obj)
-    if snap is not None:
-        try:
-            stat = snap.stat()
-            return ("snapshot", str(snap), stat.st_mtime_ns, stat.st_size)
-        except FileNotFoundError:  # training just finished and removed it
-            pass
-    return asset_version(obj)
-
-
-def preview_asset(obj):
-    """What the viewport shows of `obj`: the training's latest snapshot while it trains (the
-    volume sharpens as the network learns), else the asset."""
-    from ...core.asset.format import load_asset_bytes
-
-    key = preview_version(obj)
-    if key[0] != "snapshot":
-        return load_object_asset(obj)
-    cached = _snapshots.get(obj.session_uid)
-    if cached is not None and cached[0] == key:
-        return cached[1]
-    try:
-        asset = load_asset_bytes(Path(key[1]).read_bytes(), name=key[1])
-    except FileNotFoundError:
-        return load_object_asset(obj)
-    _snapshots.clear()  # one training's snapshot per object is plenty; a finished one is garbage
-    _snapshots[obj.session_uid] = (key, asset)
     return asset
 
 
@@ -342,8 +286,7 @@ def on_import_post(context, *_args) -> None:
     for item in context.import_items:
         obj, library = item.id, item.source_library
         if (library is None or not isinstance(obj, bpy.types.Object) or obj.library is not None
-                or item.append_action == "REUSE_LOCAL" or not getattr(obj, "neuvol", None)
-                or not obj.neuvol.is_neural):
+                or item.append_action == "REUSE_LOCAL" or not is_neural(obj)):
             continue
         # An indirectly used library's path is relative to the library that uses it.
         source = bpy.path.abspath(library.filepath, library=library.parent)
@@ -354,30 +297,16 @@ def on_import_post(context, *_args) -> None:
 
 @bpy.app.handlers.persistent
 def on_load_post(*_args) -> None:
-    from ..package import renew_unsaved_key
-
     renew_unsaved_key()
     _cache.clear()
 
 
-def _handlers():
-    found = [("save_pre", on_save_pre), ("save_post", on_save_post), ("save_post_fail", on_save_post_fail),
-             ("load_post", on_load_post)]
-    if hasattr(bpy.app.handlers, "blend_import_post"):  # Blender 4.5+
-        found.append(("blend_import_post", on_import_post))
-    return found
+HANDLERS = (("save_pre", on_save_pre), ("save_post", on_save_post), ("save_post_fail", on_save_post_fail),
+            ("load_post", on_load_post)) + (
+    (("blend_import_post", on_import_post),) if hasattr(bpy.app.handlers, "blend_import_post") else ())  # 4.5+
 
 
-def register_handlers() -> None:
-    from ..handlers import connect
-
-    connect(_handlers())
-
-
-def unregister_handlers() -> None:
-    from ..handlers import disconnect
-
-    disconnect(_handlers())
+def unregister() -> None:
     _cache.clear()
 
 
@@ -388,7 +317,7 @@ def missing_files() -> list[tuple[object, str, Path]]:
     """(object, property, path) of every neural object's asset or source that is not there
     (an asset that is embedded is not missing)."""
     found = []
-    for obj in [o for o in bpy.data.objects if getattr(o, "neuvol", None) is not None and o.neuvol.is_neural]:
+    for obj in [o for o in bpy.data.objects if is_neural(o)]:
         for prop in PATH_PROPS:
             path = resolve(obj, prop)
             if path is None or _exists(path, getattr(obj.neuvol, prop)):
@@ -406,7 +335,7 @@ def find_missing(directory: str) -> tuple[int, int]:
     wanted = [(obj, prop, path) for obj, prop, path in missing_files() if obj.library is None]
     found = 0
     for obj, prop, path in wanted:
-        candidate = _search(directory, path.name, _is_pattern(getattr(obj.neuvol, prop)))
+        candidate = _search(directory, path.name, is_sequence(getattr(obj.neuvol, prop)))
         if candidate is not None:
             set_path(obj, prop, candidate)
             found += 1
@@ -414,8 +343,6 @@ def find_missing(directory: str) -> tuple[int, int]:
 
 
 def _search(directory: str, name: str, pattern: bool) -> str | None:
-    import fnmatch
-
     frame = name.replace("#", "[0-9]")
     for folder, dirs, files in os.walk(directory):
         dirs[:] = sorted(d for d in dirs if not d.startswith("."))

@@ -6,8 +6,8 @@ import bpy
 from .. import compat, jobs
 from ..operators import tf_presets
 from ..operators.import_volume import fluid_domain
-from ..render.frame_sync import OFFSET_KEY
 from ..scene.objects import active_neural_object
+from ..scene.scene_time import OFFSET_KEY
 from ..scene.storage import embedded_bytes
 
 

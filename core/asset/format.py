@@ -108,6 +108,19 @@ class Asset:
         u_to_index[:3, 3] = -0.5
         return np.asarray(self.index_to_world, dtype=np.float64) @ u_to_index
 
+    def time_weights(self, time: float | None) -> tuple[int, int, float, float]:
+        """(key a, key b, weight of b, normalised time input) for a time in source frame numbers:
+        which two keyframe grids a time mixes, as every evaluator (CPU, CUDA, GLSL) reads them."""
+        keys = self.keyframes
+        if len(keys) == 1 or time is None:
+            return 0, 0, 0.0, 0.0
+        t = float(np.clip(time, keys[0], keys[-1]))
+        b = min(max(int(np.searchsorted(keys, t, side="right")), 1), len(keys) - 1)
+        a = b - 1
+        wb = (t - keys[a]) / (keys[b] - keys[a])
+        tn = (t - keys[0]) / (keys[-1] - keys[0]) if self.config.time_encoding == "direct" else 0.0
+        return a, b, float(wb), float(tn)
+
     def to_bytes(self) -> bytes:
         return _encode(self)
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 import struct
 import zlib
 
+import constriction
 import numpy as np
 
 from ..errors import NeuvolError
@@ -58,16 +59,12 @@ def _frequencies(counts: np.ndarray) -> np.ndarray:
 
 
 def _model(freq: np.ndarray):
-    import constriction
-
     # freq / sum in float64 is correctly rounded everywhere, so the decoder's model is the encoder's.
     return constriction.stream.model.Categorical(freq / freq.sum(), perfect=False)
 
 
 def encode(rows: np.ndarray) -> bytes:
     """Code a (C, N) uint8 array; decode(result, C, N) gives it back bit-exactly."""
-    import constriction
-
     rows = np.asarray(rows, dtype=np.uint8)
     c, n = rows.shape
     if not 1 <= c <= MAX_CHANNELS or n == 0:
@@ -89,8 +86,6 @@ def encode(rows: np.ndarray) -> bytes:
 def decode(blob: bytes | memoryview, channels: int, n: int) -> np.ndarray:
     """The (channels, n) uint8 array coded in blob; NeuvolError (a message without the file's
     name, which the caller adds) if the stream is not one `encode` could have written."""
-    import constriction
-
     blob = memoryview(blob)
     if len(blob) < 5:
         raise NeuvolError("coded section is too short")

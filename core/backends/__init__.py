@@ -28,6 +28,10 @@ from typing import Callable
 import numpy as np
 
 from ..errors import BackendError, BackendUnavailable, KernelCompileError, NeuvolError
+from ..render.cpu_renderer import render as cpu_render
+from ..util.choices import Choice, help_text, values
+from . import cuda_driver, cuda_emulator
+from .cuda_frontend import GpuEvaluator, GpuRenderer
 
 Notify = Callable[[str], None]
 
@@ -35,6 +39,8 @@ Notify = Callable[[str], None]
 @dataclass(frozen=True)
 class Backend:
     name: str
+    label: str                              # what a menu shows (Blender's Render Device)
+    description: str                        # what it is, for help texts and tooltips
     status: Callable[[], tuple[bool, str]]  # (usable, description or the reason it is not)
     sampler: Callable[[object], object] | None  # asset -> object with sample(u, time), close(); None: CPU
     renderer: Callable[[object], object]    # asset -> object with render(camera, tf, settings, box, time), close()
@@ -63,13 +69,27 @@ def unregister(name: str) -> None:
     _REGISTRY.pop(name)
 
 
+CPU = Choice("cpu", "CPU", "Always the CPU evaluator and renderer")
+
+
+def device_choices(*unregistered: Backend, checks: bool = True) -> tuple[Choice, ...]:
+    """auto, cpu and every backend (the registered ones, then `unregistered` ones a caller is
+    about to register, as the Blender add-on's "gpu"), as the choices a user picks from.
+    `checks`: also the backends "auto" never takes (the emulated CUDA device)."""
+    backends = [b for b in (*_REGISTRY.values(), *(b for b in unregistered if b.name not in _REGISTRY))
+                if checks or b.automatic]
+    automatic = " or ".join(b.label for b in backends if b.automatic)
+    auto = Choice("auto", "Auto", f"{automatic or 'A GPU backend'} when usable here, else the CPU with a notice why")
+    return (auto, CPU, *(Choice(b.name, b.label, b.description) for b in backends))
+
+
 def devices() -> tuple[str, ...]:
     """What `--device` accepts: auto, cpu and every registered backend."""
-    return ("auto", "cpu", *_REGISTRY)
+    return values(device_choices())
 
 
-DEVICE_HELP = ("where the asset is evaluated: auto (the GPU when one is usable, else the CPU with a notice), "
-               "cpu, cuda, or cuda-emulator (the CUDA kernels run on the CPU: slow, a check of the GPU path)")
+def device_help() -> str:
+    return "where the asset is evaluated: " + help_text(device_choices())
 
 
 def _quiet(_message: str) -> None:
@@ -170,7 +190,7 @@ class PointSampler(_Fallback):
     sampling = True
 
     def __init__(self, asset, device: str = "auto", notify: Notify = _quiet):
-        from ..evaluation.evaluator import Evaluator
+        from ..evaluation.evaluator import Evaluator  # numba: loaded with the first evaluation
 
         self.cpu = Evaluator(asset)
         super().__init__(asset, device, notify)
@@ -201,7 +221,7 @@ class AssetRenderer(_Fallback):
         return backend.renderer(self.asset)
 
     def field(self, time: float | None):
-        from ..evaluation.evaluator import AssetField
+        from ..evaluation.evaluator import AssetField  # numba: loaded with the first CPU render
 
         if self._field is None or self._field.time != time:
             self._field = AssetField(self.asset, time)
@@ -214,10 +234,8 @@ class AssetRenderer(_Fallback):
                 out = self._try_gpu(lambda g: g.render(camera, tf, settings, box_to_world, time))
                 if out is not None:
                     return out
-            from ..render.cpu_renderer import render
-
             box = np.eye(4) if box_to_world is None else box_to_world
-            return render(self.field(time), camera, tf, settings, box, progress)
+            return cpu_render(self.field(time), camera, tf, settings, box, progress)
 
     def march(self, camera, tf, settings=None, box_to_world=None, time: float | None = None):
         """The frame left on the GPU for drawing (the "gpu" backend's `march`), or None where the
@@ -230,42 +248,12 @@ class AssetRenderer(_Fallback):
 
 def _on(device_factory):
     """Sampler and renderer factories of the GPU front-ends (core/backends/cuda_frontend.py) on a device."""
-    def sampler(asset):
-        from .cuda_frontend import GpuEvaluator
-
-        return GpuEvaluator(asset, device_factory())
-
-    def renderer(asset):
-        from .cuda_frontend import GpuRenderer
-
-        return GpuRenderer(asset, device_factory())
-
-    return sampler, renderer
+    return (lambda asset: GpuEvaluator(asset, device_factory())), (lambda asset: GpuRenderer(asset, device_factory()))
 
 
-def _cuda_status():
-    from .cuda_driver import cuda_status
-
-    return cuda_status()
-
-
-def _cuda_device():
-    from .cuda_driver import shared_device
-
-    return shared_device()
-
-
-def _emulator_status():
-    from .cuda_emulator import emulator_status
-
-    return emulator_status()
-
-
-def _emulator_device():
-    from .cuda_emulator import shared_device
-
-    return shared_device()
-
-
-register(Backend("cuda", _cuda_status, *_on(_cuda_device)))
-register(Backend("cuda-emulator", _emulator_status, *_on(_emulator_device), automatic=False))
+# The modules' functions are looked up at each call, so a test can stand in for the driver.
+register(Backend("cuda", "CUDA", "The CUDA ray marcher and point sampler on an NVIDIA GPU; an error when it is "
+                 "not usable", lambda: cuda_driver.cuda_status(), *_on(lambda: cuda_driver.shared_device())))
+register(Backend("cuda-emulator", "CUDA Emulator", "The CUDA kernels compiled as C++ and run on the CPU: slow, "
+                 "a check of the GPU path on any machine", lambda: cuda_emulator.emulator_status(),
+                 *_on(lambda: cuda_emulator.shared_device()), automatic=False))

@@ -17,7 +17,7 @@ from .nvrtc import _nvrtc, compile_variant
 
 def _drv():
     try:
-        from cuda.bindings import driver
+        from cuda.bindings import driver  # cuda-python: optional (pip install 'neuvol[cuda]')
     except ImportError as e:
         raise BackendUnavailable(f"cuda-bindings is not installed ({e}); pip install 'neuvol[cuda]'") from None
     return driver

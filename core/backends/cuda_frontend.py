@@ -10,7 +10,9 @@ import time as _time
 import numpy as np
 
 from ..errors import NeuvolError
-from ..evaluation.evaluator import time_weights
+from ..render.cpu_renderer import RenderResult, RenderSettings
+from ..render.frame_setup import check_box, empty_bricks, skip_distances
+from ..render.transfer import lookup
 from .cuda_abi import params_struct
 from .cuda_variants import KernelVariant, pack_blob, variant_for
 
@@ -60,7 +62,7 @@ class GpuAsset:
 
     def latent(self, v: KernelVariant, time: float | None):
         """The kernel's Latent struct for a time; uploads that time's affine decode."""
-        a, b, wb, tn = time_weights(self.asset, time)
+        a, b, wb, tn = self.asset.time_weights(time)
         lat = params_struct(v)._fields_[0][1]()
         for i, h in enumerate(self.handles[a]):
             lat.tex[i] = h
@@ -148,10 +150,6 @@ class GpuRenderer:
 
     def prepare(self, camera, tf, settings=None, box_to_world=None, time: float | None = None):
         """Upload everything one frame needs; returns a launch closure (reused for timing)."""
-        from ..render.cpu_renderer import RenderSettings
-        from ..render.frame_setup import check_box, empty_bricks, skip_distances
-        from ..render.transfer import lookup
-
         self.device.make_current()
         settings = settings if settings is not None else RenderSettings()
         settings.validate()
@@ -206,8 +204,6 @@ class GpuRenderer:
 
     def render(self, camera, tf, settings=None, box_to_world=None, time: float | None = None):
         """RenderResult like core.render.cpu_renderer.render, with the same arguments and defaults."""
-        from ..render.cpu_renderer import RenderResult
-
         start = _time.perf_counter()
         launch = self.prepare(camera, tf, settings, box_to_world, time)
         self.last_ms = self.device.timed(launch, repeats=1)

@@ -13,10 +13,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..errors import BackendError, NeuvolError
+from ..render.cpu_renderer import MODES
+from ..util.choices import values
 from ..model.config import ACTIVATIONS, NetworkConfig
 
 GRADIENTS = ("none", "fd", "adjoint")
-RENDER_MODES = ("dvr", "iso")
+RENDER_MODES = values(MODES)  # NV_MODE is the index
 KERNELS = ("sample", "render")
 # (channels, hidden layers) the product ships and cuda-check must prove: the paper's Fig. 4 shapes
 # and neuvol's default network; all with F = 16 latent features.

@@ -17,6 +17,9 @@ import numpy as np
 from ..errors import BackendError
 from ..model.config import ACTIVATIONS, NetworkConfig
 from ..paths import GLSL_DIR
+from ..render.cpu_renderer import MODES
+from ..render.transfer import lookup
+from ..util.choices import values
 
 UBO_BYTES = 16384  # GL_MAX_UNIFORM_BLOCK_SIZE's guaranteed minimum
 WEIGHT_ROW = 4096  # vec4 texels per row of the weight texture
@@ -42,7 +45,7 @@ class GlslVariant:
     def defines(self) -> str:
         d = {"NV_C": self.channels, "NV_L": self.hidden_layers, "NV_F": self.latent_features,
              "NV_M": (self.channels - 4) // 2, "NV_ACT": ACTIVATIONS.index(self.activation),
-             "NV_MODE": 0 if self.mode == "dvr" else 1, "NV_SHADE": int(self.shading),
+             "NV_MODE": values(MODES).index(self.mode), "NV_SHADE": int(self.shading),
              "NV_WEIGHTS_UBO": int(self.weights_in_ubo)}
         return "".join(f"#define {k} {v}\n" for k, v in d.items())
 
@@ -181,10 +184,7 @@ def with_tile(frame: bytes, x0: int, y0: int) -> bytes:
 
 def frame_ubo(v: GlslVariant, asset, camera, tf, settings, box, time: float | None, skip) -> bytes:
     """The FrameData uniform buffer of one frame (the same inputs core/render/cpu_renderer.render takes)."""
-    from ..evaluation.evaluator import time_weights
-    from ..render.transfer import lookup
-
-    a, b, wb, tn = time_weights(asset, time)
+    a, b, wb, tn = asset.time_weights(time)
     inv_box = np.linalg.inv(box)
     inv_box3 = np.eye(4)
     inv_box3[:3, :3] = inv_box[:3, :3]

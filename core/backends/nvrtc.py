@@ -59,7 +59,7 @@ class CompiledKernel:
 
 def _nvrtc():
     try:
-        from cuda.bindings import nvrtc
+        from cuda.bindings import nvrtc  # cuda-python: optional (pip install 'neuvol[cuda]')
     except ImportError as e:
         raise BackendUnavailable(f"cuda-bindings is not installed ({e}); pip install 'neuvol[cuda]'") from None
     try:

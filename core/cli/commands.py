@@ -17,49 +17,37 @@ import sys
 import threading
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..backends import DEVICE_HELP, devices
+from .. import environment
+from ..asset.format import load_asset, save_asset
+from ..backends import PointSampler, device_help, devices
 from ..errors import NeuvolError
-
-if TYPE_CHECKING:  # the annotation only: the volume modules are imported when a command needs them
-    from ..volume.volume import Volume
-
-DTYPE_CHOICES = ("uint8", "uint16", "int16", "float32", "float64")
-
-
-def _volume_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("reading volumes (when the file name does not say)")
-    g.add_argument("--shape", type=int, nargs=3, metavar=("X", "Y", "Z"), help="dims of a .raw file, x fastest")
-    g.add_argument("--dtype", choices=DTYPE_CHOICES, help="voxel type of a .raw file")
-    g.add_argument("--byteorder", choices=("little", "big"), default="little", help="byte order of a .raw file")
-    g.add_argument("--grid", help="VDB grid name (default: density, or the only float grid)")
+from ..evaluation.metrics import max_abs_error, mse, psnr, psnr_from_mse
+from ..train.distributed import from_environment
+from ..train.events import Done, Phase
+from ..train.snapshots import SnapshotWriter, snapshot_path
+from ..volume.files import DTYPES, read_volume
+from ..volume.sequence import is_sequence, parse_frames, place_in_box, read_sequence, scan_sequence
+from ..volume.volume import Volume
+from . import cuda, render
+from .arguments import add_compress_parser, add_frames_argument, add_volume_arguments, compress_settings
+from .frames import check_time, frame_outputs, frames_summary, is_frame_pattern, run_frames
+from .progress import JsonLines, ProgressBar
 
 
 def _read(path: str, args) -> Volume:
-    from ..volume.files import read_volume
-
     return read_volume(path, shape=tuple(args.shape) if args.shape else None, dtype=args.dtype,
                        byteorder=args.byteorder, grid=args.grid)
 
 
-def _sequence_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--frames", metavar="A-B[:STEP]",
-                   help="source frames of a sequence pattern, e.g. 0-59, 0-59:2 or 3,5,7-9 (default: all files)")
-
-
 def _is_sequence(path: str, args) -> bool:
-    from ..volume.sequence import is_sequence
-
     return is_sequence(path) or args.frames is not None
 
 
 def _sequence_options(path: str, args) -> dict:
     """The frames and reader options of a sequence argument, checked (scan and read take both)."""
-    from ..volume.sequence import is_sequence, parse_frames
-
     if not is_sequence(path):
         raise NeuvolError(f"{path}: --frames needs a frame pattern (name_####.vdb or name_%04d.vdb) or a directory")
     return {"frames": parse_frames(args.frames) if args.frames is not None else None,
@@ -69,24 +57,11 @@ def _sequence_options(path: str, args) -> dict:
 
 def _scan_sequence(path: str, args, group=None):
     """A sequence to stream frames from (core/volume/sequence.SequenceBox): nothing held whole."""
-    from ..volume.sequence import scan_sequence
-
     return scan_sequence(path, group=group, **_sequence_options(path, args))
 
 
 def _read_sequence(path: str, args, box=None):
-    from ..volume.sequence import read_sequence
-
     return read_sequence(path, box=box, **_sequence_options(path, args))
-
-
-def _check_time(asset, time: float, what: str = "--time", where: str = "") -> None:
-    """Times outside the keyframes would silently clamp to the first or last frame: refuse them."""
-    keys = asset.keyframes
-    if len(keys) == 1:
-        raise NeuvolError(f"{what} applies to sequence assets; this asset holds a single volume")
-    if not keys[0] <= time <= keys[-1]:
-        raise NeuvolError(f"{where}{what} {time:g} lies outside the asset's frames {keys[0]:g}-{keys[-1]:g}")
 
 
 def _print(args, record: dict, text: str) -> None:
@@ -95,31 +70,22 @@ def _print(args, record: dict, text: str) -> None:
 
 # -- compress ------------------------------------------------------------------------------------
 def cmd_compress(args) -> int:
-    from ..asset.format import save_asset
-    from ..model.config import NetworkConfig
-    from ..pipeline.compress import CompressSettings, compress
-    from ..train.distributed import from_environment
-    from ..train.trainer import Phase
-    from ..util.memory import parse_size
-    from .progress import JsonLines, ProgressBar
+    # numba and, for training, torch: `neuvol info` and the other commands start without them
+    from ..pipeline.compress import compress, compress_sequence
 
     out = Path(args.output)
     if out.suffix.lower() != ".nvol":
         raise NeuvolError(f"{out}: the output must end in .nvol")
     if not out.parent.exists():
         raise NeuvolError(f"{out}: directory {out.parent} does not exist")
-    memory_limit = parse_size(args.memory_limit) if args.memory_limit is not None else None
     group = from_environment(args.device)  # started by torchrun: one process of several
     reporter = {"bar": ProgressBar(), "jsonl": JsonLines(), "none": None}[args.progress]
     if (args.progress == "bar" and (args.json or not sys.stderr.isatty())) or (group is not None and not group.leader):
         reporter = None
     on_phase = reporter.phase if reporter is not None else None
     sequence = _is_sequence(args.input, args)
+    settings = compress_settings(args, sequence)
     if not sequence:
-        given = [o for o, v in (("--keyframe-every", args.keyframe_every), ("--train-every", args.train_every),
-                                ("--time-encoding", args.time_encoding)) if v is not None]
-        if given:
-            raise NeuvolError(f"{args.input}: {given[0]} applies to sequences (a name_####.vdb pattern or a directory)")
         if on_phase is not None:
             on_phase(Phase("load", args.input))
         volume = _read(args.input, args)
@@ -127,27 +93,12 @@ def cmd_compress(args) -> int:
         if on_phase is not None:
             on_phase(Phase("scan", f"{args.input}: box, value range and size of every frame, one at a time"))
         volume = _scan_sequence(args.input, args, group)
-    features = NetworkConfig().latent_features if args.latent_features is None else args.latent_features
-    network = NetworkConfig(channels=args.channels, hidden_layers=args.layers, latent_features=features,
-                            activation=args.activation,
-                            time_encoding=(args.time_encoding or "direct") if sequence else "none")
-    settings = CompressSettings(ratio=args.ratio, max_bytes=args.max_bytes, network=network,
-                                epochs=args.epochs, time_limit=args.time_limit, lr=args.lr, loss=args.loss,
-                                sampling=args.sampling, seed=args.seed, device=args.device,
-                                threads=args.threads, keyframe_every=args.keyframe_every or 10,
-                                train_every=args.train_every or 1, memory_limit=memory_limit,
-                                full_evaluation=args.full_evaluation, latent_bits=args.latent_bits,
-                                search_features=args.latent_features is None)
     snapshot = None
     if args.snapshot_every > 0 and (group is None or group.leader):
-        from ..train.snapshots import SnapshotWriter, snapshot_path
-
         snapshot = SnapshotWriter(snapshot_path(out), args.snapshot_every)
     with stop_requests(stdin=args.progress == "jsonl") as stopping:
         try:
             if sequence:
-                from ..pipeline.compress import compress_sequence
-
                 if args.progress == "bar" and not args.json:
                     f = volume.frames
                     print(f"{volume.source}: {len(f)} frames ({f[0]}-{f[-1]}) in a "
@@ -170,9 +121,10 @@ def cmd_compress(args) -> int:
                 snapshot.remove()
             if group is not None:
                 group.close()
-        summary = {**result.summary(), "output": str(out), "input": args.input}
+        done = Done.from_summary(result.summary(), str(out), args.input)
+        summary = done.record()
         if args.progress == "jsonl":
-            JsonLines().emit({"event": "done", **summary})
+            JsonLines().emit(done)
         elif args.json:
             print(json.dumps(summary, indent=2))
         else:
@@ -261,16 +213,6 @@ def _sequence_lines(s: dict) -> list[str]:
             f"{s['network']['time_encoding']}, keyframes at {', '.join(f'{t:g}' for t in k)}"]
 
 
-def _latent_bits(text: str) -> float | str:
-    """auto, plain or a number; core.pipeline.compress checks the number's range."""
-    if text in ("auto", "plain"):
-        return text
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected auto, plain or a number of bits, got {text!r}") from None
-
-
 def _latent_line(asset) -> list[str]:
     c = asset.header.get("latent_coding")
     if not isinstance(c, dict) or c.get("method") != "rate":
@@ -298,8 +240,6 @@ def _proxy_text(proxy: dict) -> str:
 
 
 def cmd_info(args) -> int:
-    from ..asset.format import load_asset
-
     asset = load_asset(args.asset)
     s = _asset_summary(args.asset, asset)
     n = s["network"]
@@ -324,7 +264,7 @@ def _decode_outputs(args, asset, out: Path) -> list[tuple[Path, float | None]]:
     if args.time is not None and args.frames is not None:
         raise NeuvolError("give either --time or --frames, not both")
     if args.time is not None:
-        _check_time(asset, args.time)
+        check_time(asset, args.time)
         if pattern:
             raise NeuvolError(f"{out}: --time writes one volume; give a file name without a frame slot")
         return [(out, args.time)]
@@ -336,85 +276,14 @@ def _decode_outputs(args, asset, out: Path) -> list[tuple[Path, float | None]]:
     return frame_outputs(asset, args.asset, out, args.frames)
 
 
-def is_frame_pattern(out: Path) -> bool:
-    """An output name with a frame slot (out_####.exr, out_%04d.vdb): one file per frame."""
-    from ..volume.sequence import is_sequence
-
-    return is_sequence(out) and not Path(out).is_dir()
-
-
-def frame_outputs(asset, source: str, out: Path, frames: str | None) -> list[tuple[Path, float]]:
-    """(file, time) per frame of a frame-pattern output, for `decode` and `render`: the frames of
-    --frames, or every source frame of the asset. Refuses an output without a frame slot, a
-    single-volume asset and frames outside the asset's keyframes, before anything is written."""
-    from ..volume.sequence import parse_frames, parse_pattern
-
-    out = Path(out)
-    if not is_frame_pattern(out):
-        raise NeuvolError(f"{out}: --frames needs an output pattern like {out.stem}_####{out.suffix}")
-    if len(asset.keyframes) == 1:
-        what = "--frames" if frames is not None else "a frame pattern"
-        raise NeuvolError(f"{source}: {what} needs a sequence asset; this asset holds a single volume")
-    if frames is not None:
-        numbers = parse_frames(frames)
-    else:
-        seq = asset.header.get("sequence") or {}
-        numbers = seq.get("frames") or list(range(int(asset.keyframes[0]), int(asset.keyframes[-1]) + 1))
-    for n in numbers:
-        _check_time(asset, float(n), "frame", f"{source}: ")
-    p = parse_pattern(out)
-    return [(p.path(n), float(n)) for n in numbers]
-
-
-def run_frames(args, outputs: list[tuple[Path, float]], problem, make, made: str) -> dict:
-    """Write each (file, time) of a frame-pattern output on its own, so a farm can split a range
-    over tasks and a rerun resumes: a file that is already whole (`problem(path)` is None) is
-    skipped unless --overwrite; any other is written by `make(path, time)` (atomically: a killed
-    task never leaves a partial frame under its name). Prints a line per frame as it goes (not
-    with --json) and returns the record: per frame its status (`made` or "skipped") and counts."""
-    import time as clock
-
-    frames = []
-    for path, t in outputs:
-        entry = {"frame": int(t), "file": str(path)}
-        why = "missing" if not path.exists() else ("overwritten" if args.overwrite else problem(path))
-        if why is None:
-            entry["status"] = "skipped"
-            line = f"{path}: skipped (already done)"
-        else:
-            start = clock.perf_counter()
-            make(path, t)
-            entry.update(status=made, seconds=round(clock.perf_counter() - start, 4))
-            if why != "missing":
-                entry["replaced"] = why
-            note = "" if why == "missing" else " (overwritten)" if why == "overwritten" else f" (replaced: {why})"
-            line = f"{path}: {made} in {entry['seconds']:.2f} s{note}"
-        frames.append(entry)
-        if not args.json:
-            print(line, flush=True)
-    return {"frames": frames, made: sum(f["status"] == made for f in frames),
-            "skipped": sum(f["status"] == "skipped" for f in frames)}
-
-
-def frames_summary(out: Path, record: dict, made: str) -> str:
-    """The last line of a frame-pattern command."""
-    from ..volume.sequence import format_frames
-
-    numbers = [f["frame"] for f in record["frames"]]
-    return (f"{out}: {len(numbers)} frame{'s' * (len(numbers) != 1)} ({format_frames(numbers)}): "
-            f"{record[made]} {made}, {record['skipped']} skipped (already done)")
-
-
 def _sampler(asset, device: str):
     """The point sampler for --device, telling on stderr when it is not the one asked for."""
-    from ..backends import PointSampler
-
     return PointSampler(asset, device, notify=lambda m: print(f"neuvol: {m}", file=sys.stderr))
 
 
 def cmd_decode(args) -> int:
-    from ..asset.format import load_asset
-    from ..evaluation.to_files import write_decoded
+    # numba: the evaluator's kernels load with the first command that decodes
+    from ..evaluation.to_files import box_index_to_world, check_outputs, decoded_file_problem, write_decoded
 
     asset = load_asset(args.asset)
     dims = tuple(args.resolution) if args.resolution else tuple(asset.dims)
@@ -423,8 +292,6 @@ def cmd_decode(args) -> int:
     dtype = args.dtype or ("float32" if out.suffix.lower() == ".vdb" else asset.header.get("source", {}).get("dtype", "float32"))
     record = {"output": str(out), "dims": list(dims), "dtype": dtype}
     if is_frame_pattern(out):  # frame by frame, resumable (a farm task's share of the frames)
-        from ..evaluation.to_files import box_index_to_world, check_outputs, decoded_file_problem
-
         check_outputs([p for p, _ in outputs])
         to_world = box_index_to_world(asset, dims)
         sampler = None  # built once, at the first frame to write (none when every frame is done)
@@ -457,22 +324,18 @@ def _sizes_record(path: str, asset, source_bytes: int, lo: float, hi: float) -> 
 
 
 def cmd_evaluate(args) -> int:
-    from ..asset.format import load_asset
-    from ..evaluation.evaluator import decode
-    from ..evaluation.metrics import max_abs_error, psnr
+    from ..evaluation.evaluator import decode  # numba: loaded by the commands that decode
 
     asset = load_asset(args.asset)
     if _is_sequence(args.reference, args):
         return _evaluate_sequence(args, asset)
     if args.time is not None:
-        _check_time(asset, args.time)
+        check_time(asset, args.time)
     elif len(asset.keyframes) > 1:
         raise NeuvolError(f"{args.asset}: a sequence asset is evaluated against a frame pattern, or against "
                           f"one frame with --time T")
     volume = _read(args.reference, args)
     if args.time is not None:
-        from ..volume.sequence import place_in_box
-
         volume = place_in_box(volume, asset.dims, asset.index_to_world)
     if tuple(volume.dims) != tuple(asset.dims):
         raise NeuvolError(f"{args.reference}: dims {volume.dims} differ from the asset's {tuple(asset.dims)}")
@@ -488,14 +351,13 @@ def cmd_evaluate(args) -> int:
 
 def _evaluate_sequence(args, asset) -> int:
     """PSNR per frame and pooled over frames (mean MSE first), over the frames' data range."""
-    from ..evaluation.evaluator import decode
-    from ..evaluation.metrics import max_abs_error, mse, psnr_from_mse
+    from ..evaluation.evaluator import decode  # numba: loaded by the commands that decode
 
     if args.time is not None:
         raise NeuvolError("--time evaluates one frame file; against a sequence every frame is evaluated at its own number")
     seq = _read_sequence(args.reference, args, box=(tuple(asset.dims), asset.index_to_world))
     for n, path in zip(seq.frames, seq.paths):
-        _check_time(asset, float(n), "frame", f"{path}: ")
+        check_time(asset, float(n), "frame", f"{path}: ")
     lo, hi = seq.value_range()
     rng = hi - lo
     trained = set((asset.header.get("sequence") or {}).get("trained", []))
@@ -523,59 +385,10 @@ def _evaluate_sequence(args, asset) -> int:
 
 # -- parser --------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    from ..model.config import ACTIVATIONS
-
     p = argparse.ArgumentParser(prog="neuvol", description="Compress volumes into fV-SRN neural assets and render them.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    c = sub.add_parser("compress", help="train an asset from a volume (.raw, .npy, .vdb)")
-    c.add_argument("input")
-    c.add_argument("-o", "--output", required=True, help="asset file (.nvol)")
-    size = c.add_mutually_exclusive_group()
-    size.add_argument("--ratio", type=float, help="target compression ratio (source bytes / asset bytes)")
-    size.add_argument("--max-bytes", type=int, help="largest asset file size in bytes")
-    c.add_argument("--time-limit", type=float, help="seconds of training; stops cleanly and keeps the best model")
-    c.add_argument("--epochs", type=int, help="epochs (default 200, or unlimited within --time-limit)")
-    c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
-    c.add_argument("--threads", type=int, help="CPU threads for training (default: all cores)")
-    c.add_argument("--lr", type=float, default=0.01, help="Adam learning rate (paper: 0.01)")
-    c.add_argument("--loss", choices=("l1", "l2"), default="l1")
-    c.add_argument("--sampling", choices=("uniform", "density", "adaptive"), default="uniform",
-                   help="training positions: uniform, density-weighted, or adaptive on the error")
-    n = c.add_argument_group("network (defaults: the paper's recommended 3x32 + output, F=16)")
-    n.add_argument("--channels", type=int, default=32)
-    n.add_argument("--layers", type=int, default=3, help="hidden layers")
-    n.add_argument("--latent-features", type=int, default=None,
-                   help="channels of the latent grid, a multiple of 16 (default 16; under --latent-bits auto the "
-                        "search may choose 32 instead unless this is given)")
-    n.add_argument("--activation", choices=ACTIVATIONS, default="snakealt")
-    n.add_argument("--latent-bits", type=_latent_bits, default="auto", metavar="auto|plain|BITS",
-                   help="mean coded bits per latent value to train the grid for (quantisation-aware, with a rate "
-                        "term); auto: bits (or plain) and latent features chosen by a short search under "
-                        "--ratio/--max-bytes (else 2 bits), plain for sequences; plain: 8-bit min/max grids "
-                        "without a rate term")
-    c.add_argument("--progress", choices=("bar", "jsonl", "none"), default="bar",
-                   help="bar on a terminal's stderr, or JSON lines on stdout for programs (which may "
-                        "send 'stop' on stdin to stop early and keep the best model)")
-    c.add_argument("--json", action="store_true", help="print the summary as JSON")
-    c.add_argument("--memory-limit", metavar="SIZE",
-                   help="memory the run may use, e.g. 8G or 500M (default: half the RAM); a long sequence "
-                        "then trains from a rotating working set of frames")
-    c.add_argument("--full-evaluation", action="store_true",
-                   help="measure a sequence at every voxel of every frame (default: a random subset "
-                        "with a 95%% confidence interval, so the run ends soon after --time-limit)")
-    c.add_argument("--snapshot-every", type=float, default=0.0, metavar="SECONDS",
-                   help="while training, save the network so far every SECONDS beside the output "
-                        "(NAME.training.nvol, removed at the end) for a viewer to show; 0: off")
-    t = c.add_argument_group("sequences (INPUT is name_####.vdb, name_%%04d.vdb or a directory of frames)")
-    _sequence_args(t)
-    t.add_argument("--keyframe-every", type=int, help="a latent grid every K-th frame, and at the last (default 10)")
-    t.add_argument("--train-every", type=int, help="train on every N-th frame and the keyframes (default 1: all)")
-    t.add_argument("--time-encoding", choices=("latent", "direct"),
-                   help="direct (default): keyframe grids plus time as a network input; latent: keyframe grids only")
-    _volume_args(c)
-    c.set_defaults(func=cmd_compress)
+    add_compress_parser(sub).set_defaults(func=cmd_compress)
 
     i = sub.add_parser("info", help="describe an asset")
     i.add_argument("asset")
@@ -586,29 +399,26 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("asset")
     d.add_argument("-o", "--output", required=True)
     d.add_argument("--resolution", type=int, nargs=3, metavar=("X", "Y", "Z"), help="default: the source dims")
-    d.add_argument("--dtype", choices=DTYPE_CHOICES, help="default: the source dtype (float32 for .vdb)")
+    d.add_argument("--dtype", choices=tuple(DTYPES), help="default: the source dtype (float32 for .vdb)")
     d.add_argument("--time", type=float, help="sequence assets: source frame number, fractions in between")
     d.add_argument("--frames", metavar="A-B[:STEP]",
                    help="sequence assets: frames to write to an output pattern like out_####.vdb (default: all); "
                         "frames already written whole are skipped")
     d.add_argument("--overwrite", action="store_true",
                    help="with a frame pattern: write every frame, even those already done")
-    d.add_argument("--device", choices=devices(), default="auto", help=DEVICE_HELP)
+    d.add_argument("--device", choices=devices(), default="auto", help=device_help())
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_decode)
 
     e = sub.add_parser("evaluate", help="PSNR and max error of an asset against the original volume or sequence")
     e.add_argument("asset")
     e.add_argument("reference")
-    e.add_argument("--device", choices=devices(), default="auto", help=DEVICE_HELP)
+    e.add_argument("--device", choices=devices(), default="auto", help=device_help())
     e.add_argument("--json", action="store_true")
     e.add_argument("--time", type=float, help="sequence asset against one frame file: its source frame number")
-    _sequence_args(e)
-    _volume_args(e)
+    add_frames_argument(e)
+    add_volume_arguments(e)
     e.set_defaults(func=cmd_evaluate)
-
-    from .. import environment
-    from . import cuda, render
 
     render.add_commands(sub)
     cuda.add_commands(sub)

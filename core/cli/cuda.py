@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import sys
 
+from ..backends.cuda_check import format_table, run_check
 from ..backends.cuda_driver import cuda_status
 from ..backends.cuda_variants import DEFAULT_ARCHS
 from ..backends.nvrtc import nvrtc_version
@@ -21,8 +22,6 @@ def add_commands(subparsers) -> None:
 
 
 def cmd_cuda_check(args) -> int:
-    from ..backends.cuda_check import format_table, run_check
-
     archs = [a.strip() for a in args.arch.split(",") if a.strip()]
     if not archs:
         raise NeuvolError("--arch needs at least one architecture, e.g. sm_90")

@@ -1,17 +1,10 @@
-"""Training progress for a terminal (a one-line bar on stderr) or a program (JSON lines on stdout).
-
-The JSON-lines form is the protocol the Blender add-on reads from its training subprocess:
-{"event": "phase", "phase": "scan" | "load" | "search" | "train" | "evaluate" | "save", "detail": ...}
-as each step begins, {"event": "progress", ...} per epoch (the rate–distortion search's proxies
-too: `fraction` covers the whole run), then one {"event": "done", ...}.
-"""
+"""Training progress for a terminal (a one-line bar on stderr) or a program (JSON lines on stdout,
+the protocol of core/train/events.py, which the Blender add-on reads from its training process)."""
 from __future__ import annotations
 
-import json
 import sys
-from dataclasses import asdict
 
-from ..train.trainer import Phase, Progress
+from ..train.events import Event, Phase, Progress, to_line
 
 
 def _clock(seconds: float) -> str:
@@ -52,13 +45,13 @@ class JsonLines:
         self.stream = stream
 
     def __call__(self, p: Progress) -> None:
-        self.emit({"event": "progress", **asdict(p)})
+        self.emit(p)
 
     def phase(self, p: Phase) -> None:
-        self.emit({"event": "phase", **asdict(p)})
+        self.emit(p)
 
-    def emit(self, record: dict) -> None:
-        self.stream.write(json.dumps(record) + "\n")
+    def emit(self, event: Event) -> None:
+        self.stream.write(to_line(event) + "\n")
         self.stream.flush()
 
     def close(self) -> None:

@@ -13,14 +13,18 @@ from pathlib import Path
 
 import numpy as np
 
-from ..backends import DEVICE_HELP, devices
+from ..asset.format import load_asset
+from ..backends import AssetRenderer, device_help, devices
 from ..errors import NeuvolError
 from ..render.camera import Camera
 from ..render.cpu_renderer import MODES, RenderSettings, render
 from ..render.field import GRADIENT_METHODS, GridField
-from ..render.image_files import save_image
+from ..render.image_files import image_problem, save_image
 from ..render.image_metrics import psnr, ssim
-from ..render.transfer import resolve_tf
+from ..render.transfer import presets, resolve_tf
+from ..util.choices import help_text, values
+from ..volume.files import read_volume
+from .frames import frame_outputs, frames_summary, is_frame_pattern, run_frames
 
 
 def load_field(path: str, time: float | None = None):
@@ -29,8 +33,7 @@ def load_field(path: str, time: float | None = None):
     if not p.exists():
         raise NeuvolError(f"{path}: no such file")
     if p.suffix.lower() == ".nvol":
-        from ..asset.format import load_asset
-        from ..evaluation.evaluator import AssetField
+        from ..evaluation.evaluator import AssetField  # numba: loaded when an asset is rendered
 
         asset = load_asset(p)
         if time is not None:
@@ -42,8 +45,6 @@ def load_field(path: str, time: float | None = None):
         return AssetField(asset, time), asset.normalised_to_world()
     if time is not None:
         raise NeuvolError(f"{path}: --time applies to sequence assets (.nvol), not to a volume file")
-    from ..volume.files import read_volume
-
     volume = read_volume(p)
     return GridField.from_volume(volume), volume.normalised_to_world()
 
@@ -94,9 +95,9 @@ def _add_render_options(p: argparse.ArgumentParser) -> None:
                    help="orbit distance in world units (default: the volume's bounding sphere fills the view)")
     p.add_argument("--fov", type=float, default=40.0, help="field of view across the larger side, degrees")
     p.add_argument("--ortho", action="store_true", help="orthographic instead of perspective")
-    p.add_argument("--tf", default="grayscale", help="transfer function preset name or JSON file")
+    p.add_argument("--tf", default="grayscale", help=f"transfer function: a preset ({', '.join(presets())}) or a JSON file")
     p.add_argument("--opacity-scale", type=float, default=1.0)
-    p.add_argument("--mode", choices=MODES, default="dvr")
+    p.add_argument("--mode", choices=values(MODES), default="dvr", help=help_text(MODES))
     p.add_argument("--iso", type=float, default=0.5, help="iso value in normalised density (iso mode)")
     p.add_argument("--step", type=float, default=0.5, help="step size in voxels")
     p.add_argument("--shading", action="store_true", help="Blinn-Phong shading in DVR (always on for iso)")
@@ -114,7 +115,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("-o", "--output", required=True, help="image to write (.exr with depth, or .png)")
     p.add_argument("--camera", default="orbit", help="'orbit' or a JSON file with view/projection matrices")
     p.add_argument("--yaw", type=float, default=30.0, help="orbit azimuth in degrees")
-    p.add_argument("--device", choices=devices(), default="auto", help=DEVICE_HELP)
+    p.add_argument("--device", choices=devices(), default="auto", help=device_help())
     p.add_argument("--frames", metavar="A-B[:STEP]",
                    help="sequence assets: render each frame (0-199, 0-58:2, 3,5,7-9) to an output pattern "
                         "like out_####.exr (a pattern alone: every source frame); frames already written "
@@ -136,12 +137,8 @@ def renderer_for(field, device: str):
     """(render function, backend name) for a loaded INPUT: core/backends.AssetRenderer for an
     asset (a GPU backend's fused marcher, or the CPU with a one-line notice why), the CPU
     renderer for a plain volume."""
-    from ..evaluation.evaluator import AssetField
-
-    if not isinstance(field, AssetField):
+    if isinstance(field, GridField):
         return render, "cpu"
-    from ..backends import AssetRenderer
-
     r = AssetRenderer(field.asset, device, notify=lambda m: print(f"neuvol: {m}", file=sys.stderr))
     if r.gpu is None:
         return render, "cpu"
@@ -160,8 +157,6 @@ def _camera(args, box: np.ndarray) -> Camera:
 
 
 def cmd_render(args) -> int:
-    from .commands import is_frame_pattern
-
     _check_size(args)
     out = Path(args.output)
     if out.suffix.lower() not in (".exr", ".png"):
@@ -188,10 +183,8 @@ def cmd_render(args) -> int:
 
 def _render_frames(args, out: Path) -> int:
     """One image per source frame (time = the frame number, as --time), each on its own and
-    resumable (core/cli/commands.run_frames): the asset, camera and renderer are set up once, and only the
+    resumable (core/cli/frames.run_frames): the asset, camera and renderer are set up once, and only the
     field's time changes from frame to frame."""
-    from ..render.image_files import image_problem
-    from .commands import frame_outputs, frames_summary, run_frames
 
     what = "--frames" if args.frames is not None else "a frame pattern"
     if args.time is not None:

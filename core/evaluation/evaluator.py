@@ -12,21 +12,8 @@ import numpy as np
 from ..asset.format import Asset
 from ..cpu_kernels import forward
 from ..errors import NeuvolError
+from ..render.field import fd_gradient
 from ..util.threads import pool
-
-
-def time_weights(asset: Asset, time: float | None) -> tuple[int, int, float, float]:
-    """(key a, key b, weight of b, normalised time input) for a time in source frame numbers;
-    the CUDA backend uses the same function."""
-    keys = asset.keyframes
-    if len(keys) == 1 or time is None:
-        return 0, 0, 0.0, 0.0
-    t = float(np.clip(time, keys[0], keys[-1]))
-    b = min(max(int(np.searchsorted(keys, t, side="right")), 1), len(keys) - 1)
-    a = b - 1
-    wb = (t - keys[a]) / (keys[b] - keys[a])
-    tn = (t - keys[0]) / (keys[-1] - keys[0]) if asset.config.time_encoding == "direct" else 0.0
-    return a, b, float(wb), float(tn)
 
 
 PIECE = 1 << 16  # samples per pool task: long enough to amortise the hand-off, short enough to balance
@@ -75,7 +62,7 @@ class Evaluator:
         return cached[1], self._ones, self._zeros
 
     def _inputs(self, u: np.ndarray, time: float | None):
-        a, b, wb, tn = time_weights(self.asset, time)
+        a, b, wb, tn = self.asset.time_weights(time)
         u = np.ascontiguousarray(u, dtype=np.float32).reshape(-1, 3)
         return u, np.float32(tn), self._table(a, b, wb)
 
@@ -179,6 +166,4 @@ class AssetField:
             return self.evaluator.sample_with_gradient(u, self.time)
         if method != "fd":
             raise NeuvolError(f"unknown gradient method {method!r}; choose fd or adjoint")
-        from ..render.field import fd_gradient
-
         return fd_gradient(self, u)

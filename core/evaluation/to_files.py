@@ -19,7 +19,7 @@ import numpy as np
 
 from ..asset.format import Asset
 from ..errors import NeuvolError
-from ..volume.files import EXTENSIONS, write_volume
+from ..volume.files import EXTENSIONS, read_volume, write_volume
 from ..volume.volume import Volume
 from .evaluator import decode_normalised
 
@@ -94,8 +94,6 @@ def decoded_file_problem(path: Path, dims: tuple[int, int, int], dtype: str, ind
     when it is: it must read back (a truncated file does not) with those dims and dtype. A .vdb
     keeps only nonzero voxels as float32 (float64 for float64): its active box must lie inside the
     `dims` grid on the `index_to_world` lattice."""
-    from ..volume.files import read_volume
-
     path = Path(path)
     raw = path.suffix.lower() == ".raw"
     try:

@@ -21,10 +21,6 @@ import numpy as np
 from ..asset import section_coding
 from ..asset.bricks import brick_grid_bytes
 from ..asset.format import Asset, LatentGrid, load_asset_bytes
-
-# How far the network may overshoot its voxel-centre values inside a brick (normalised units);
-# with none, skipping changed bonsai pixels by up to 1e-2.
-NETWORK_BRICK_MARGIN = 4.0 / 255.0
 from ..errors import NeuvolError
 from ..evaluation.metrics import psnr_from_mse
 from ..evaluation.quality import Quality, sequence_quality, volume_quality
@@ -32,45 +28,15 @@ from ..model.config import NetworkConfig
 from ..util.memory import (STEP_ALLOWANCE, default_limit, mib, network_training_bytes, peak_resident_bytes,
                            resident_bytes)
 from ..volume.volume import Volume
+from .settings import CompressSettings
 from .budget import HEADER_RESERVE, choose_brick, fit_latent_res, fixed_bytes
-from .rd_search import SEARCH_SHARE
+from ..train.events import Phase
+from ..train.settings import RateSettings, TrainSettings
+from .rd_search import DEFAULT_BITS, SEARCH_SHARE, Outcome, search
 
-
-@dataclass
-class CompressSettings:
-    """A size target (ratio or max_bytes; ratio wins if both) plus the network and training setup.
-
-    network: the base network; its latent_res is replaced by the budget's choice when a size
-    target is given. epochs: None trains 200 epochs, or until time_limit when one is given.
-    Training fields are passed through to trainer.TrainSettings.
-    """
-
-    ratio: float | None = None
-    max_bytes: int | None = None
-    network: NetworkConfig = field(default_factory=NetworkConfig)
-    epochs: int | None = None
-    time_limit: float | None = None
-    lr: float = 0.01
-    loss: str = "l1"
-    batch_size: int = 16384
-    sampling: str = "uniform"
-    seed: int = 0
-    device: str = "auto"
-    threads: int | None = None
-    keyframe_every: int = 10  # sequences: a latent grid every K-th frame (and at the last frame)
-    train_every: int = 1  # sequences: train on every N-th frame (and every keyframe)
-    memory_limit: int | None = None  # bytes; None: half the physical RAM (core/util/memory.py)
-    full_evaluation: bool = False  # sequences: every voxel of every frame instead of a subsample
-    # Latent grid coding: "auto" (with a size target, the rate–distortion search of
-    # core/pipeline/rd_search.py picks the coded bits per latent value; else its default; a sequence's
-    # grids are plain), a number of
-    # mean coded bits per value to train for (quantisation-aware, core/train/latent_rate.py), or
-    # "plain": min/max 8-bit grids trained without a rate term (asset format 1's way).
-    latent_bits: float | str = "auto"
-    latent_step: float = 0.0625
-    # Under "auto" the search may also change the network's latent features (16 or 32); False
-    # keeps the configured count (the CLI's --latent-features given explicitly).
-    search_features: bool = True
+# How far the network may overshoot its voxel-centre values inside a brick (normalised units);
+# with none, skipping changed bonsai pixels by up to 1e-2.
+NETWORK_BRICK_MARGIN = 4.0 / 255.0
 
 
 @dataclass
@@ -158,8 +124,6 @@ def build_asset(model, cfg: NetworkConfig, volume: Volume, value_range, header: 
 
 def _train_settings(settings: CompressSettings, resident_frames: int | None = None, rate=None, spent: float = 0.0):
     """`spent`: seconds of the time limit the rate–distortion search already took."""
-    from ..train.trainer import TrainSettings  # torch is imported only when training
-
     epochs = settings.epochs or (10**9 if settings.time_limit else 200)
     limit = None if settings.time_limit is None else max(settings.time_limit - spent, 0.05 * settings.time_limit)
     return TrainSettings(epochs=epochs, time_limit=limit, lr=settings.lr,
@@ -183,8 +147,6 @@ def _latent_bits(settings: CompressSettings) -> float | str | None:
 def _rate(bits: float | None, step: float, cfg: NetworkConfig, allowance: int | None, keyframes: int = 1):
     """The rate term's settings: steered to the bits the budget leaves per latent value, or to
     `bits` without a budget; None for plain 8-bit grids."""
-    from ..train.latent_rate import RateSettings
-
     if bits is None or not cfg.latent_features:
         return None
     if allowance is not None:
@@ -224,8 +186,6 @@ def _choose_bits(settings: CompressSettings, sized: Callable, limit: int | None,
                  on_phase, should_stop):
     """The rate–distortion search's Outcome (core/pipeline/rd_search.py): without one, the fixed bits
     (None: plain grids) and no proxies."""
-    from .rd_search import DEFAULT_BITS, Outcome, search
-
     bits = _latent_bits(settings)
     if bits != "auto":
         return Outcome(bits)
@@ -279,7 +239,7 @@ def _resident_frames(frames, settings: CompressSettings, source: str, cfg: Netwo
                      keyframes: int = 1) -> tuple[int, dict]:
     """How many training frames fit the memory limit beside what the process already holds and
     the network's training state (a large budget is a large latent grid)."""
-    from ..train.working_set import memory_for
+    from ..train.working_set import memory_for  # torch: only a run that trains loads it
 
     limit = settings.memory_limit or default_limit()
     taken = resident_bytes() + STEP_ALLOWANCE + network_training_bytes(cfg, keyframes)
@@ -295,8 +255,6 @@ def _resident_frames(frames, settings: CompressSettings, source: str, cfg: Netwo
 
 
 def _phase(on_phase: Callable | None, name: str, detail: str = "") -> None:
-    from ..train.trainer import Phase
-
     if on_phase is not None:
         on_phase(Phase(name, detail))
 
@@ -352,7 +310,8 @@ def compress(volume: Volume, settings: CompressSettings,
     core/train/snapshots.SnapshotWriter that saves the network as it learns. `progress` sees the
     trainer's Progress per epoch, `on_phase` a trainer.Phase as each step begins. `group`
     (core/train/distributed.Group): one process of a data-parallel run; only rank 0 gets a result."""
-    from ..train.trainer import train  # torch is imported only when training
+    # torch: only a run that trains loads it (the module imports in Blender's Python without it)
+    from ..train.trainer import train
     from ..train.working_set import TrainingFrames
 
     value_range = volume.value_range()
@@ -436,6 +395,7 @@ def compress_sequence(seq, settings: CompressSettings, progress: Callable | None
     whose frames are read on demand) into one asset with a latent grid per keyframe; the size
     target covers all source frames' voxel bytes. With a `group` each process trains on its
     share of the training frames and only rank 0 measures the asset and gets a result."""
+    # torch: only a run that trains loads it (the module imports in Blender's Python without it)
     from ..train.trainer import FrameTimes, train
     from ..train.working_set import TrainingFrames
 

@@ -31,6 +31,9 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
+from ..errors import NeuvolError
+from ..train.events import Phase
+
 SEARCH_BITS: tuple[float | None, ...] = (None, 1.0, 1.5, 2.0, 3.0)
 """Coded bits per latent value to try; None is a plain 8-bit grid."""
 FEATURE_CHOICES = (16, 32)
@@ -125,9 +128,6 @@ def search(ts, features: int, sized: Callable, fit: Callable, on_phase: Callable
     rate and feature count (raising NeuvolError if the budget cannot hold it); `fit(cfg,
     train_settings, start, span)` runs the trainer, reporting progress as the fraction
     start + span · its own, and returns its TrainResult."""
-    from ..errors import NeuvolError
-    from ..train.trainer import Phase
-
     screen = candidates(features, vary_features)
     proxy, finalists = plan(ts, screen)
     out = Outcome(DEFAULT_BITS)

@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import NeuvolError
+from ..util.choices import Choice, values
 from .camera import Camera
 from .field import Field, check_gradient_method
 from .frame_setup import check_box, empty_bricks, skip_distances
@@ -24,7 +25,11 @@ from .shading import Material
 from .transfer import TransferFunction
 from .wavefront import MarchSetup, Rays, march_tile
 
-MODES = ("dvr", "iso")
+MODES = (
+    Choice("dvr", "DVR", "Direct volume rendering through the transfer function"),
+    Choice("iso", "Iso", "The first surface at the iso value, shaded"),
+)
+"""What a frame shows; their order is the kernels' NV_MODE (cuda/render.cu, glsl/march.frag)."""
 
 
 @dataclass
@@ -49,8 +54,8 @@ class RenderSettings:
     material: Material = dc_field(default_factory=Material)
 
     def validate(self) -> None:
-        if self.mode not in MODES:
-            raise NeuvolError(f"unknown render mode {self.mode!r}; choose one of {', '.join(MODES)}")
+        if self.mode not in values(MODES):
+            raise NeuvolError(f"unknown render mode {self.mode!r}; choose one of {', '.join(values(MODES))}")
         if not (self.step > 0 and math.isfinite(self.step)):
             raise NeuvolError(f"step must be a positive number of voxels, got {self.step}")
         if not 0 < self.early_termination <= 1:

@@ -29,7 +29,7 @@ def _check_folder(path: Path) -> None:
 
 def save_exr(path: str | os.PathLike, rgba: np.ndarray, depth: np.ndarray | None = None) -> None:
     """float32 R, G, B, A (premultiplied, as EXR defines alpha) and Z when depth is given."""
-    import OpenEXR
+    import OpenEXR  # optional: only EXR files need it
 
     path = Path(path)
     _check_folder(path)
@@ -51,7 +51,7 @@ def save_exr(path: str | os.PathLike, rgba: np.ndarray, depth: np.ndarray | None
 
 def load_exr(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
     """(rgba float32 (H, W, 4), depth (H, W) or None) from an EXR written by save_exr."""
-    import OpenEXR
+    import OpenEXR  # optional: only EXR files need it
 
     path = Path(path)
     try:
@@ -79,7 +79,7 @@ def srgb_decode(encoded: np.ndarray) -> np.ndarray:
 
 def save_png(path: str | os.PathLike, rgba: np.ndarray) -> None:
     """8-bit RGBA with straight alpha (PNG has no premultiplied mode), colour sRGB-encoded."""
-    from PIL import Image
+    from PIL import Image  # optional: only PNG/JPEG files need it (Blender's Python has none)
 
     path = Path(path)
     _check_folder(path)
@@ -94,7 +94,7 @@ def save_png(path: str | os.PathLike, rgba: np.ndarray) -> None:
 
 def load_png(path: str | os.PathLike) -> np.ndarray:
     """Premultiplied linear float32 (H, W, 4) from an 8-bit PNG (the inverse of save_png)."""
-    from PIL import Image
+    from PIL import Image  # optional: only PNG/JPEG files need it (Blender's Python has none)
 
     path = Path(path)
     try:
@@ -137,7 +137,7 @@ def image_problem(path: str | os.PathLike, width: int, height: int) -> str | Non
                 f.seek(max(path.stat().st_size - 12, 0))
                 if f.read() != _PNG_END:
                     return "truncated PNG (no IEND chunk at its end)"
-            from PIL import Image
+            from PIL import Image  # optional: only PNG/JPEG files need it (Blender's Python has none)
 
             with Image.open(path) as im:
                 if im.mode != "RGBA":

@@ -17,7 +17,7 @@ def _over_black(rgba: np.ndarray) -> np.ndarray:
 
 def psnr(reference: np.ndarray, test: np.ndarray) -> float:
     """dB over data range 1; inf for identical images."""
-    from skimage.metrics import peak_signal_noise_ratio
+    from skimage.metrics import peak_signal_noise_ratio  # optional: Blender's Python has no scikit-image
 
     a, b = _over_black(reference), _over_black(test)
     if np.array_equal(a, b):
@@ -27,7 +27,7 @@ def psnr(reference: np.ndarray, test: np.ndarray) -> float:
 
 def ssim(reference: np.ndarray, test: np.ndarray) -> float:
     """Mean SSIM over RGB, Gaussian 11x11 window (sigma 1.5) as in Wang et al. 2004."""
-    from skimage.metrics import structural_similarity
+    from skimage.metrics import structural_similarity  # optional: Blender's Python has no scikit-image
 
     a, b = _over_black(reference), _over_black(test)
     return float(structural_similarity(a, b, data_range=1.0, channel_axis=-1, gaussian_weights=True,

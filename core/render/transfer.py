@@ -105,8 +105,9 @@ def load_tf(path: str | os.PathLike) -> TransferFunction:
     return TransferFunction.from_dict(d, where=str(path))
 
 
-def preset_names() -> list[str]:
-    return sorted(p.stem for p in PRESET_DIR.glob("*.json"))
+def presets() -> dict[str, Path]:
+    """The shipped presets (core/render/tf_presets/): name -> file, what `--tf NAME` takes."""
+    return {p.stem: p for p in sorted(PRESET_DIR.glob("*.json"))}
 
 
 def resolve_tf(spec: str) -> TransferFunction:
@@ -118,7 +119,7 @@ def resolve_tf(spec: str) -> TransferFunction:
         return tf
     if Path(spec).is_file():
         return load_tf(spec)
-    raise NeuvolError(f"{spec}: no such transfer function file or preset (presets: {', '.join(preset_names())})")
+    raise NeuvolError(f"{spec}: no such transfer function file or preset (presets: {', '.join(presets())})")
 
 
 def lookup(texture: np.ndarray, v: np.ndarray) -> np.ndarray:

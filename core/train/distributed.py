@@ -38,20 +38,20 @@ class Group:
 
     def gather(self, obj) -> list:
         """Every rank's `obj`, in rank order, on every rank."""
-        import torch.distributed as dist
+        import torch.distributed as dist  # torch: a distributed run only
 
         out = [None] * self.size
         dist.all_gather_object(out, obj)
         return out
 
     def sum_(self, t):
-        import torch.distributed as dist
+        import torch.distributed as dist  # torch: a distributed run only
 
         dist.all_reduce(t)
         return t
 
     def broadcast_parameters(self, model) -> None:
-        import torch.distributed as dist
+        import torch.distributed as dist  # torch: a distributed run only
 
         for p in model.parameters():
             dist.broadcast(p.data, 0)
@@ -59,7 +59,7 @@ class Group:
     def average_gradients(self, params: list, *extra: float) -> list[float]:
         """Replace each gradient by the mean over ranks, in one all-reduce that also averages
         `extra` scalars (the step's loss and MSE)."""
-        import torch
+        import torch  # torch: a distributed run only
 
         grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
         flat = torch.cat([g.reshape(-1) for g in grads] + [torch.tensor(extra, dtype=grads[0].dtype,
@@ -73,7 +73,7 @@ class Group:
         return flat[at:].tolist()
 
     def close(self) -> None:
-        import torch.distributed as dist
+        import torch.distributed as dist  # torch: a distributed run only
 
         if dist.is_initialized():
             dist.destroy_process_group()
@@ -83,8 +83,8 @@ def from_environment(device: str = "auto") -> Group | None:
     """The group torchrun started this process in, joined; None when it runs alone."""
     if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
         return None
-    import torch
-    import torch.distributed as dist
+    import torch  # torch: a distributed run only
+    import torch.distributed as dist  # torch: a distributed run only
 
     if not dist.is_initialized():
         cuda = device != "cpu" and torch.cuda.is_available()

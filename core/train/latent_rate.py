@@ -20,12 +20,13 @@ trainer therefore trains the grid the way it will be stored:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from ..asset.section_coding import entropy_bits
+from ..cpu_kernels import rate
+from .settings import RateSettings
 
 # Every this many steps the exact entropy is measured and λ and the channel scales updated.
 CONTROL_EVERY = 8
@@ -35,18 +36,6 @@ CONTROL_EVERY = 8
 INTEGRAL = 0.03
 PROPORTIONAL = 1.5
 INITIAL_LAMBDA = 1e-3
-
-
-@dataclass(frozen=True)
-class RateSettings:
-    """step: Δ, the quantisation step of every latent value (the network's first layer sets the
-    scale the values live at, so one fixed step for all channels loses nothing).
-    bits_per_value: the mean coded bits per latent value to steer to (from the size budget).
-    hard_from: the fraction of the schedule after which the forward pass sees rounded values."""
-
-    step: float = 0.0625
-    bits_per_value: float = 2.0
-    hard_from: float = 0.85
 
 
 LEVEL_WINDOW = 1024  # levels counted per channel: ±512 steps, far beyond what training reaches
@@ -96,8 +85,6 @@ class LatentRate:
         self.steps += 1
         step = np.float32(self.s.step)
         if self.cpu:
-            from ..cpu_kernels import rate
-
             tab = self._rows(self.latent)
             rate.forward_table(tab, self._rows(self.fwd), step, self._draw(), hard, 0, tab.shape[0])
             return self.latent + (self.fwd - self.latent.detach()) if self.graph else self.fwd
@@ -110,8 +97,6 @@ class LatentRate:
         """Add λ · d(estimated bits)/d(value), at this step's noisy values, to the latent
         table's gradient (after the step's own gradient is in)."""
         if self.cpu:
-            from ..cpu_kernels import rate
-
             tab = self._rows(self.latent)
             rate.add_rate_gradient(tab, self._rows(self.latent.grad), self.weights(), np.float32(self.s.step),
                                            self._draw(), 0, tab.shape[0])
@@ -120,8 +105,6 @@ class LatentRate:
 
     def level_counts(self) -> np.ndarray:
         """(K, F, LEVEL_WINDOW) counts of the rounded table's levels."""
-        from ..cpu_kernels import rate
-
         values = self.latent.detach().cpu().numpy()
         counts = np.zeros((values.shape[0], values.shape[2], LEVEL_WINDOW), np.int64)
         rate.level_counts(values.reshape(-1, values.shape[2]), values.shape[1], np.float32(self.s.step), counts)

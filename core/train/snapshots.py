@@ -12,6 +12,8 @@ import os
 import time
 from pathlib import Path
 
+from ..asset.format import save_asset
+
 SUFFIX = ".training.nvol"
 
 
@@ -35,8 +37,6 @@ class SnapshotWriter:
         return time.monotonic() - self._last >= self.every_s
 
     def write(self, asset, epoch: int) -> None:
-        from ..asset.format import save_asset
-
         asset.header["snapshot"] = {"epoch": int(epoch)}
         save_asset(asset, self.path)
         self._last = time.monotonic()

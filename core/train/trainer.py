@@ -29,68 +29,12 @@ from ..errors import NeuvolError
 from ..model.config import NetworkConfig
 from ..model.torch_fvsrn import FVSRN, trilinear_corners
 from ..util.threads import pool
-from .latent_rate import LatentRate, RateSettings
+from .cpu_step import FusedStep
+from .events import Phase, Progress
+from .latent_rate import LatentRate
 from .sampling import CellSampler, coarse_cells, density_weights
+from .settings import TrainSettings
 from .working_set import TrainingFrames, WorkingSet
-
-LOSSES = ("l1", "l2")
-SAMPLINGS = ("uniform", "density", "adaptive")
-
-
-@dataclass
-class TrainSettings:
-    """How to train. `epochs` is an upper bound when `time_limit` is set."""
-
-    epochs: int = 200
-    time_limit: float | None = None
-    lr: float = 0.01
-    final_lr_fraction: float = 0.02
-    loss: str = "l1"
-    batch_size: int = 16384
-    samples_per_epoch: int | None = None  # default: the voxel count, clamped to [2^18, 2^20]
-    sampling: str = "uniform"
-    resample_every: int = 10  # epochs between adaptive error-grid updates
-    seed: int = 0
-    device: str = "auto"
-    threads: int | None = None
-    resident_frames: int | None = None  # sequences: frames held at once (None: all); core/train/working_set.py
-    rate: RateSettings | None = None  # quantisation-aware latents with a rate term (core/train/latent_rate.py)
-
-    def __post_init__(self) -> None:
-        if self.loss not in LOSSES:
-            raise NeuvolError(f"unknown loss {self.loss!r}; choose l1 or l2")
-        if self.sampling not in SAMPLINGS:
-            raise NeuvolError(f"unknown sampling {self.sampling!r}; choose {', '.join(SAMPLINGS)}")
-        if self.epochs < 1:
-            raise NeuvolError(f"epochs must be at least 1, got {self.epochs}")
-        if self.time_limit is not None and self.time_limit <= 0:
-            raise NeuvolError(f"time limit must be positive, got {self.time_limit}")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise NeuvolError(f"unknown device {self.device!r}; choose auto, cpu or cuda")
-
-
-@dataclass
-class Progress:
-    """What the CLI progress bar and the Blender panel show."""
-
-    epoch: int
-    epochs: int
-    loss: float
-    psnr_db: float
-    elapsed_s: float
-    eta_s: float
-    fraction: float
-    frames: int = 1  # training frames (1 for a single volume); PSNR is pooled over them
-
-
-@dataclass
-class Phase:
-    """A step of a compress run other than training (scan, load, evaluate, save), for progress
-    displays: training alone is what --time-limit bounds."""
-
-    phase: str
-    detail: str = ""
-
 
 @dataclass
 class TrainResult:
@@ -359,7 +303,6 @@ def _fused_step(model: FVSRN, working: WorkingSet, value_range, loss: str, devic
     thread (core/train/cpu_step.py); None on a GPU, where autograd's kernels are the fast path."""
     if device.type != "cpu":
         return None
-    from .cpu_step import FusedStep
     step = FusedStep(model, working.data, value_range, loss, torch.get_num_threads())
     step.warm_up()
     torch.set_num_threads(1)  # PyTorch's own threads (Adam, the draws) would contend with it

@@ -104,7 +104,7 @@ def fuel_asset(tmp_path_factory) -> Path:
     import numpy as np
 
     from neuvol.core.asset.format import save_asset
-    from neuvol.core.pipeline.compress import CompressSettings, compress
+    from neuvol.core import CompressSettings, compress
     from neuvol.core.volume.volume import Volume
 
     raw = data_file("fuel_64x33x32_uint8.raw")

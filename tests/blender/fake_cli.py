@@ -1,8 +1,9 @@
-"""A stand-in for `neuvol.core.cli compress ... --progress jsonl` that speaks the same protocol.
+"""A stand-in for `neuvol.core.cli compress ... --progress jsonl`: the real CLI's arguments
+(core/cli/arguments.py) and events (core/train/events.py), without the training.
 
 It lets the subprocess, progress and cancel plumbing be tested in milliseconds: one progress line
-per "epoch" (EPOCHS of DELAY seconds each), a `stop` line on stdin (or SIGINT/SIGTERM) stops early, and it always ends with
-"done" after writing the output file. An input whose name contains "bad" fails like a user error.
+per "epoch" (--epochs, default 5, of --delay seconds each), a `stop` line on stdin (or
+SIGINT/SIGTERM) stops early, and it always ends with `Done` after writing the output file. An input whose name contains "bad" fails like a user error.
 With --snapshot-every and --snapshot-from ASSET it leaves a copy of that real asset as the
 training snapshot (NAME.training.nvol) after the first epoch and removes it at the end, as the
 real CLI does.
@@ -10,13 +11,15 @@ With --frames (A-B or A,B,...) it reports a sequence: training frames in every p
 --train-every-th), the frame count and keyframes (every --keyframe-every-th and the last) in "done".
 """
 import argparse
-import json
 import os
 import shutil
 import signal
 import sys
 import threading
 import time
+
+from neuvol.core.cli.arguments import add_compress_parser
+from neuvol.core.train.events import Done, Phase, Progress, to_line
 
 stop = False
 
@@ -34,23 +37,11 @@ def _stop_on_stdin():
 
 
 def main():
-    parser = argparse.ArgumentParser()
-    parser.add_argument("command")
-    parser.add_argument("input")
-    parser.add_argument("-o", "--output", required=True)
-    parser.add_argument("--ratio", type=float)
-    parser.add_argument("--time-limit", type=float)
-    parser.add_argument("--device")
-    parser.add_argument("--progress")
-    parser.add_argument("--grid")
-    parser.add_argument("--frames")
-    parser.add_argument("--keyframe-every", type=int, default=10)
-    parser.add_argument("--train-every", type=int, default=1)
-    parser.add_argument("--epochs", type=int, default=5)
-    parser.add_argument("--delay", type=float, default=0.01)
-    parser.add_argument("--snapshot-every", type=float, default=0.0)
-    parser.add_argument("--snapshot-from")
-    args = parser.parse_args()
+    compress = add_compress_parser(argparse.ArgumentParser().add_subparsers(dest="command", required=True))
+    compress.add_argument("--delay", type=float, default=0.01)
+    compress.add_argument("--snapshot-from")
+    args = compress.parse_args(sys.argv[2:])  # after "compress"
+    epochs, every, train_every = args.epochs or 5, args.keyframe_every or 10, args.train_every or 1
     snapshot = args.output[:-len(".nvol")] + ".training.nvol" if args.snapshot_from else None
     if "bad" in args.input:
         print(f"neuvol: error: {args.input}: not a volume", file=sys.stderr)
@@ -60,13 +51,13 @@ def main():
     threading.Thread(target=_stop_on_stdin, daemon=True).start()
     print("a stray line that is not JSON", flush=True)
     frames = _frames(args.frames) if args.frames else [0]
-    keys = frames[::args.keyframe_every] + ([frames[-1]] if (len(frames) - 1) % args.keyframe_every else [])
-    trained = sorted(set(frames[::args.train_every]) | set(keys))
+    keys = frames[::every] + ([frames[-1]] if (len(frames) - 1) % every else [])
+    trained = sorted(set(frames[::train_every]) | set(keys))
     sequence = {"frames": len(frames), "keyframes": keys} if args.frames else {}
     done_epochs = 0
-    for phase in ("load", "train"):  # as core/train/trainer.Phase reaches --progress jsonl
-        print(json.dumps({"event": "phase", "phase": phase, "detail": ""}), flush=True)
-    for epoch in range(1, args.epochs + 1):
+    for phase in ("load", "train"):
+        print(to_line(Phase(phase)), flush=True)
+    for epoch in range(1, epochs + 1):
         if stop:
             break
         time.sleep(args.delay)
@@ -74,20 +65,17 @@ def main():
         if snapshot and epoch == 1:
             shutil.copyfile(args.snapshot_from, snapshot + ".tmp")
             os.replace(snapshot + ".tmp", snapshot)
-        print(json.dumps({"event": "progress", "epoch": epoch, "epochs": args.epochs, "loss": 1.0 / epoch,
-                          "psnr_db": 20.0 + epoch, "elapsed_s": epoch * args.delay,
-                          "eta_s": (args.epochs - epoch) * args.delay, "fraction": epoch / args.epochs,
-                          "frames": len(trained)}), flush=True)
+        print(to_line(Progress(epoch, epochs, 1.0 / epoch, 20.0 + epoch, epoch * args.delay,
+                               (epochs - epoch) * args.delay, epoch / epochs, len(trained))), flush=True)
     for phase in ("evaluate", "save"):
-        print(json.dumps({"event": "phase", "phase": phase, "detail": ""}), flush=True)
+        print(to_line(Phase(phase)), flush=True)
     with open(args.output, "wb") as f:
         f.write(b"fake asset")
     if snapshot and os.path.exists(snapshot):
         os.remove(snapshot)
-    print(json.dumps({"event": "done", "psnr_db": 20.0 + done_epochs, "ratio": args.ratio, "asset_bytes": 10,
-                      "original_bytes": 1000, "train_seconds": done_epochs * args.delay, "epochs": done_epochs,
-                      "output": args.output, "stopped": "cancelled" if stop else "epochs", **sequence}),
-          flush=True)
+    print(to_line(Done(args.output, args.input, psnr_db=20.0 + done_epochs, ratio=args.ratio or 0.0, asset_bytes=10,
+                       original_bytes=1000, train_seconds=done_epochs * args.delay, epochs=done_epochs,
+                       stopped="cancelled" if stop else "epochs", **sequence)), flush=True)
     return 0
 
 

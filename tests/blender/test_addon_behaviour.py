@@ -7,14 +7,13 @@ from __future__ import annotations
 
 import importlib
 import shutil
-import sys
 import time
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from support.blender import FAKE_CLI, MODULE, bpy, data_file, require_openvdb
+from support.blender import MODULE, bpy, data_file, fake_training_command, require_openvdb
 from support.requirements import require_module
 
 pytestmark = pytest.mark.blender
@@ -29,8 +28,7 @@ def addon_module(name):
 def fake_training(obj, tmp_path, *extra):
     """A background training job for `obj` driven by the stand-in CLI (milliseconds per epoch)."""
     training, ops_compress = addon_module("jobs.training_process"), addon_module("operators.compress")
-    args = training.compress_args("vol.raw", str(tmp_path / f"{obj.name}.nvol"), 50, 5, "cpu")
-    work = training.TrainingJob([sys.executable, str(FAKE_CLI), *args, *extra])
+    work = training.TrainingJob(fake_training_command(str(tmp_path / f"{obj.name}.nvol"), *extra))
     return addon_module("jobs").start(ops_compress.track(obj, work))
 
 
@@ -399,30 +397,28 @@ def test_a_large_preset_fits_a_ramp_and_a_deleted_decode_comes_back(blank, fuel_
 def test_the_viewport_shows_the_training_snapshot_until_the_asset_is_saved(blank, tmp_path, fuel_asset):
     """While an object trains, what the viewport draws is the training's latest snapshot
     (NAME.training.nvol beside the asset); once training saved the asset, the asset."""
-    storage, training, jobs = addon_module("scene.storage"), addon_module("jobs.training_process"), addon_module("jobs")
+    viewport, training, jobs = addon_module("render.viewport"), addon_module("jobs.training_process"), addon_module("jobs")
     obj = imported(blank)
     out = tmp_path / "fuel.nvol"
     obj.neuvol.asset_path = str(out)
-    assert not storage.has_preview(obj)
-    args = training.compress_args("vol.raw", str(out), 50, 5, "cpu")
-    work = training.TrainingJob([sys.executable, str(FAKE_CLI), *args, "--epochs", "100000", "--delay", "0.01",
-                                 "--snapshot-from", str(fuel_asset)])
+    assert not viewport.has_preview(obj)
+    work = training.TrainingJob(fake_training_command(str(out), "--epochs", "100000", "--delay", "0.01",
+                                                      "--snapshot-from", str(fuel_asset)))
     job = jobs.start(addon_module("operators.compress").track(obj, work))
     snapshot = tmp_path / "fuel.training.nvol"
     deadline = time.monotonic() + 30
     while not snapshot.exists() and time.monotonic() < deadline:
         jobs.tick()
         time.sleep(0.02)
-    assert storage.has_preview(obj) and not storage.has_asset(obj)
-    assert storage.preview_version(obj)[:2] == ("snapshot", str(snapshot))
-    assert storage.preview_asset(obj).dims == (64, 33, 32)
-    overlay = addon_module("render.viewport")
-    during = overlay.view_key(*overlay_view(), obj)
+    assert viewport.has_preview(obj) and not addon_module("scene.storage").has_asset(obj)
+    assert viewport.preview_version(obj)[:2] == ("snapshot", str(snapshot))
+    assert viewport.preview_asset(obj).dims == (64, 33, 32)
+    during = viewport.view_key(*overlay_view(), obj)
     jobs.cancel(job)
     finish(job)
     assert not snapshot.exists()
-    assert storage.preview_version(obj)[:2] == ("file", str(out))
-    assert overlay.view_key(*overlay_view(), obj) != during  # the preview restarts with the asset
+    assert viewport.preview_version(obj)[:2] == ("file", str(out))
+    assert viewport.view_key(*overlay_view(), obj) != during  # the preview restarts with the asset
 
 
 def overlay_view():

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from support.blender import FAKE_CLI, MODULE, ROOT, bpy, require_openvdb
+from support.blender import FAKE_CLI, MODULE, ROOT, bpy, core_module, require_openvdb
 from support.requirements import require, require_module
 
 pytestmark = pytest.mark.blender
@@ -51,7 +51,7 @@ def plume_asset(smoke_dir, tmp_path_factory) -> Path:
     """A sequence asset of frames 1-5 (keyframes 1, 3, 5), one epoch through core's API."""
     require_module("torch")
     from neuvol.core.asset.format import save_asset
-    from neuvol.core.pipeline.compress import CompressSettings, compress_sequence
+    from neuvol.core import CompressSettings, compress_sequence
     from neuvol.core.volume.sequence import read_sequence
 
     seq = read_sequence(smoke_dir / "smoke_####.vdb")
@@ -79,7 +79,7 @@ def test_pattern_import_records_the_sequence_and_its_original_plays_alike(blank,
     assert tuple(s.source_dims) == box.dims and s.original_bytes == box.nbytes  # every frame's bytes
     np.testing.assert_allclose(addon_module("scene.placement").box_to_world(obj.matrix_world), box.normalised_to_world(),
                                atol=1e-6)
-    assert obj[addon_module("render.frame_sync").OFFSET_KEY] == 1.0  # scene frame 1 shows frame 2, as Blender's import does
+    assert obj[addon_module("scene.scene_time").OFFSET_KEY] == 1.0  # scene frame 1 shows frame 2, as Blender's import does
     original = s.original
     assert original.data.is_sequence and original.data.sequence_mode == "EXTEND"
     for f in range(-1, 7):
@@ -112,7 +112,7 @@ def test_a_numbered_file_brings_its_siblings_and_a_selection_its_files(blank, sm
 
 
 def test_native_sequence_volume_and_neural_object_show_the_same_frame(blank, smoke_dir, plume_asset):
-    frames = addon_module("render.frame_sync")
+    frames = addon_module("scene.scene_time")
     volume = bpy.data.volumes.new("plume")
     volume.filepath = str(smoke_dir / "smoke_0001.vdb")
     volume.is_sequence = True
@@ -175,7 +175,7 @@ def test_fluid_cache_imports_its_density_frames_in_the_domains_cells(blank, tmp_
     pattern = cache / "data" / "fluid_data_####.vdb"
     assert Path(s.source_path) == pattern and s.source_grid == "density"
     assert (s.source_frames, s.source_frame_count) == ("1-3", 3)  # the domain's cache range
-    assert obj[addon_module("render.frame_sync").OFFSET_KEY] == -2.0 and s.original == domain
+    assert obj[addon_module("scene.scene_time").OFFSET_KEY] == -2.0 and s.original == domain
 
     # Cached cell (i, j, k) is the domain's cell: 32 x 32 x 64 cells over the cube [-1, 1]^3.
     box = scan_sequence(pattern, frames=[1, 2, 3])
@@ -203,11 +203,14 @@ def test_sequence_training_arguments_and_progress(blank, smoke_dir, tmp_path):
     out = str(tmp_path / "plume.nvol")
     folder = tmp_path / "handover"
     folder.mkdir()
-    source, args = ops_compress.training_args(obj, out, 200, 30, "cpu", 0, folder)
-    # The training Python may have no OpenVDB: the frames are handed over as .npz files.
-    assert args == ["compress", str(folder / "smoke_####.npz"), "-o", out, "--ratio", "200", "--time-limit", "30",
-                    "--device", "cpu", "--progress", "jsonl", "--snapshot-every", "3", "--frames", "1-5",
-                    "--keyframe-every", "2", "--train-every", "2"]
+    settings = ops_compress.object_settings(obj, ratio=200, time_limit=30, device="cpu", max_bytes=0)
+    assert (settings.keyframe_every, settings.train_every, settings.network.time_encoding) == (2, 2, "direct")
+    source, args = ops_compress.training_args(obj, out, settings, folder)
+    # What the real CLI makes of them: the object's settings, on the frames handed over as .npz files
+    # (the training Python may have no OpenVDB).
+    parsed = core_module("cli").build_parser().parse_args(args)
+    assert core_module("cli.arguments").compress_settings(parsed, sequence=True) == settings
+    assert (parsed.input, parsed.output, parsed.frames) == (str(folder / "smoke_####.npz"), out, "1-5")
     assert not any(folder.iterdir())  # written on the job's worker thread, not here
     source.write_handover()
     read_sequence = sys.modules[f"{MODULE}.core.volume.sequence"].read_sequence
@@ -217,21 +220,21 @@ def test_sequence_training_arguments_and_progress(blank, smoke_dir, tmp_path):
     assert handed.source == original.source and handed.paths == original.paths  # the asset names the VDBs
 
     statuses = []
-    job = ops_compress.track(obj, training.TrainingJob([sys.executable, str(FAKE_CLI), *args]))
+    job = ops_compress.track(obj, training.TrainingJob([sys.executable, str(FAKE_CLI), *args, "--epochs", "5"]))
     addon_module("jobs").run_blocking(job, on_progress=lambda w: statuses.append(w.status))
     assert any(t.startswith("epoch 5/5 · 3 training frames · 25.0 dB") for t in statuses)  # frames 1, 3, 5
     assert s.status.startswith("done: 25.00 dB over 5 frames (3 keyframes)")
 
     s.source_frames = "1-7"
     with pytest.raises(NeuvolError, match="frame 6 is missing"):
-        ops_compress.training_args(obj, out, 200, 30, "cpu", 0, folder)
+        ops_compress.training_args(obj, out, settings, folder)
 
 
 def test_compress_then_decode_to_a_native_sequence_in_step(blank, smoke_dir, tmp_path):
     require_module("torch")
     from neuvol.core.volume.files import read_volume
 
-    frames = addon_module("render.frame_sync")
+    frames = addon_module("scene.scene_time")
     storage = addon_module("scene.storage")
     assert bpy.ops.neuvol.import_volume(filepath=str(smoke_dir / "smoke_####.vdb"), frames="1-3") == {"FINISHED"}
     obj = blank.active_object

@@ -31,7 +31,7 @@ def plume(tmp_path_factory) -> Path:
     """A sequence asset of the real smoke plume's frames 19 and 29 (both keyframes)."""
     require_module("torch")
     from neuvol.core.asset.format import save_asset
-    from neuvol.core.pipeline.compress import CompressSettings, compress_sequence
+    from neuvol.core import CompressSettings, compress_sequence
     from neuvol.core.volume.sequence import read_sequence
 
     pattern = data_file("fuel_64x33x32_uint8.raw").parents[1] / "sequences" / "smoke_plume" / "raw"
@@ -241,9 +241,9 @@ def test_border_and_crop_render_their_part(blank, fuel_asset, tmp_path):
 
 def test_only_what_the_view_layer_renders_is_composited(blank, fuel_asset, tmp_path):
     obj, scene = fuel_in_front_of_a_camera(blank, fuel_asset)
-    final_render = addon_module("render.final")
+    selection = addon_module("render.selection")
     layer = scene.view_layers[0]
-    assert final_render.renders_in(obj, layer)
+    assert selection.renders_in(obj, layer)
 
     def alpha() -> float:
         scene.render.filepath = str(tmp_path / "vl.exr")
@@ -252,16 +252,16 @@ def test_only_what_the_view_layer_renders_is_composited(blank, fuel_asset, tmp_p
 
     assert alpha() > 0.3
     obj.hide_render = True
-    assert not final_render.renders_in(obj, layer) and alpha() == 0.0
+    assert not selection.renders_in(obj, layer) and alpha() == 0.0
     obj.hide_render = False
     shelf = bpy.data.collections.new("Shelf")
     scene.collection.children.link(shelf)
     for c in list(obj.users_collection):
         c.objects.unlink(obj)
     shelf.objects.link(obj)
-    assert final_render.renders_in(obj, layer)
+    assert selection.renders_in(obj, layer)
     layer.layer_collection.children["Shelf"].exclude = True
-    assert not final_render.renders_in(obj, layer) and alpha() == 0.0
+    assert not selection.renders_in(obj, layer) and alpha() == 0.0
     layer.layer_collection.children["Shelf"].exclude = False
     assert alpha() > 0.3
 
@@ -270,7 +270,7 @@ def uniform_asset(tmp_path) -> Path:
     """A 24^3 box of density 1 inside a one-voxel border of 0 (so the normalised range is 0..1)."""
     require_module("torch")
     from neuvol.core.asset.format import save_asset
-    from neuvol.core.pipeline.compress import CompressSettings, compress
+    from neuvol.core import CompressSettings, compress
     from neuvol.core.volume.volume import Volume
 
     data = np.zeros((24, 24, 24), np.float32)
@@ -343,7 +343,7 @@ def test_object_motion_and_frame_offset_are_honoured(blank, plume, tmp_path):
     scene = blank.scene
     scene.render.film_transparent = True
     cam.animation_data_clear()
-    obj[addon_module("render.frame_sync").OFFSET_KEY] = 10.0
+    obj[addon_module("scene.scene_time").OFFSET_KEY] = 10.0
     start = obj.location.copy()
     for frame, dx in ((9, 0.0), (19, 0.4 * max(obj.scale))):
         obj.location = start + type(start)((dx, 0.0, 0.0))
@@ -357,7 +357,7 @@ def test_object_motion_and_frame_offset_are_honoured(blank, plume, tmp_path):
     for frame in (9, 19):
         scene.frame_set(frame)
         camera = look.scene_camera(scene, bpy.context.evaluated_depsgraph_get())
-        time = addon_module("render.frame_sync").object_time(obj, scene)
+        time = addon_module("scene.scene_time").object_time(obj, scene)
         assert time == frame + 10
         want = render.render(evaluator.AssetField(asset, time), camera, look.transfer_function(obj),
                              look.render_settings(obj), look.object_box(obj)).rgba

@@ -18,7 +18,7 @@ def moving_blob(tmp_path_factory):
     """Two frames (source frames 10 and 14) of a blob moving along x, a few seconds of training."""
     require_module("torch")
     from neuvol.core.asset.format import save_asset
-    from neuvol.core.pipeline.compress import CompressSettings, compress_sequence
+    from neuvol.core import CompressSettings, compress_sequence
     from neuvol.core.volume.sequence import VolumeSequence
 
     n = 16
@@ -34,7 +34,7 @@ def moving_blob(tmp_path_factory):
 
 
 def test_scene_frame_picks_the_source_frame_and_restarts_the_preview(blank, moving_blob):
-    frames = sys.modules[f"{MODULE}.addon.render.frame_sync"]
+    frames = sys.modules[f"{MODULE}.addon.scene.scene_time"]
     overlay = sys.modules[f"{MODULE}.addon.render.viewport"]
     assert bpy.ops.neuvol.import_volume(filepath=str(moving_blob)) == {"FINISHED"}
     obj = bpy.context.active_object
@@ -56,7 +56,7 @@ def test_renders_at_two_frames_differ(blank, moving_blob):
     from neuvol.core.render.cpu_renderer import RenderSettings, render
     from neuvol.core.render.transfer import resolve_tf
 
-    frames = sys.modules[f"{MODULE}.addon.render.frame_sync"]
+    frames = sys.modules[f"{MODULE}.addon.scene.scene_time"]
     storage = sys.modules[f"{MODULE}.addon.scene.storage"]
     assert bpy.ops.neuvol.import_volume(filepath=str(moving_blob)) == {"FINISHED"}
     obj = bpy.context.active_object

@@ -34,7 +34,7 @@ def trained(channels=32, layers=3, activation="snakealt"):
     require_module("torch")
     key = (channels, layers, activation)
     if key not in _ASSETS:
-        from neuvol.core.pipeline.compress import CompressSettings, compress
+        from neuvol.core import CompressSettings, compress
         from neuvol.core.model.config import NetworkConfig
         from neuvol.core.volume.files import read_volume
 
@@ -49,7 +49,7 @@ def trained(channels=32, layers=3, activation="snakealt"):
 @pytest.fixture(scope="module")
 def plume():
     require_module("torch")
-    from neuvol.core.pipeline.compress import CompressSettings, compress_sequence
+    from neuvol.core import CompressSettings, compress_sequence
     from neuvol.core.volume.sequence import read_sequence
 
     pattern = data_file("fuel_64x33x32_uint8.raw").parents[1] / "sequences" / "smoke_plume" / "raw"
@@ -184,7 +184,7 @@ def test_render_neural_volume_on_the_gpu_device(gpu_ready, blank, fuel_asset):
     blank.scene.camera = cam
     blank.scene.render.resolution_x, blank.scene.render.resolution_y = 48, 36
     blank.scene.render.resolution_percentage = 100
-    prefs = addon_module("preferences").preferences()
+    prefs = addon_module("package").preferences()
     images = {}
     try:
         for device in ("cpu", "gpu"):

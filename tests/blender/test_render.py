@@ -174,7 +174,7 @@ def test_render_device_preference_picks_the_backend(blank, fuel_asset, monkeypat
     renderers.clear()
     obj = import_asset(fuel_asset)
     add_camera(blank, size=(16, 12))
-    prefs = addon_module("preferences").preferences()
+    prefs = addon_module("package").preferences()
     prefs.render_device = "auto"
     assert bpy.ops.neuvol.render() == {"FINISHED"}
     asset = addon_module("scene.storage").load_object_asset(obj)

@@ -10,57 +10,29 @@ from pathlib import Path
 
 import pytest
 
-from support.blender import FAKE_CLI
+from support.blender import fake_training_command
+from neuvol.addon.jobs.training_process import TrainingJob, cli_command, format_phase, format_progress
 from neuvol.addon.jobs.worker import JobError
-from neuvol.addon.jobs.training_process import (TrainingJob, cli_command, compress_args, format_phase, format_progress,
-                                   parse_event)
+from neuvol.core.train.events import Phase, Progress
 
 
 def fake(*extra: str, source: str = "vol.raw", output: str) -> list[str]:
-    return [sys.executable, str(FAKE_CLI), *compress_args(source, output, 50, 5, "cpu"), *extra]
-
-
-def test_parse_event_keeps_json_events_and_ignores_other_lines():
-    assert parse_event('{"event": "progress", "epoch": 1}\n') == {"event": "progress", "epoch": 1}
-    assert parse_event("Epoch 1 of 10") is None
-    assert parse_event('{"no_event": 1}') is None
-    assert parse_event('{"event": "progress", ') is None
-    assert parse_event("") is None
+    return fake_training_command(output, *extra, source=source)
 
 
 def test_format_progress_shows_epoch_psnr_and_eta():
-    text = format_progress({"event": "progress", "epoch": 3, "epochs": 40, "psnr_db": 31.24, "eta_s": 75})
+    text = format_progress(Progress(epoch=3, epochs=40, loss=0.1, psnr_db=31.24, elapsed_s=5, eta_s=75, fraction=0.075))
     assert text == "epoch 3/40 · 31.2 dB · ETA 1 min 15 s"
 
 
 def test_phases_other_than_training_show_in_the_status_line():
     """Scan, load, evaluate and save have no epochs: the status says what the child is doing."""
-    assert format_phase({"event": "phase", "phase": "scan"}) == "reading the frames…"
-    assert format_phase({"event": "phase", "phase": "evaluate"}) == "measuring quality…"
+    assert format_phase(Phase("scan")) == "reading the frames…"
+    assert format_phase(Phase("evaluate")) == "measuring quality…"
     job = TrainingJob([])
-    job._apply({"event": "progress", "epoch": 2, "epochs": 4, "fraction": 0.5})
-    job._apply({"event": "phase", "phase": "evaluate", "detail": "60 frames"})
+    job._apply(Progress(epoch=2, epochs=4, loss=0.1, psnr_db=20.0, elapsed_s=1.0, eta_s=1.0, fraction=0.5))
+    job._apply(Phase("evaluate", "60 frames"))
     assert job.status == "measuring quality…" and job.fraction == 0.5
-
-
-def test_compress_args_follow_the_cli():
-    args = compress_args("in.raw", "out.nvol", 100, 30, "auto", shape=(4, 5, 6), dtype="uint16")
-    assert args == ["compress", "in.raw", "-o", "out.nvol", "--ratio", "100", "--time-limit", "30",
-                    "--device", "auto", "--progress", "jsonl", "--snapshot-every", "3",
-                    "--shape", "4", "5", "6", "--dtype", "uint16"]
-    # The real CLI's parser takes them (the fake one only mimics it).
-    from neuvol.core.cli import build_parser
-
-    parsed = build_parser().parse_args(args)
-    assert parsed.snapshot_every == 3.0 and parsed.shape == [4, 5, 6]
-    # The CLI takes one size target: a byte budget replaces the ratio.
-    args = compress_args("in.vdb", "out.nvol", 100, 30, "cpu", max_bytes=4096, grid="temperature")
-    assert args[4:6] == ["--max-bytes", "4096"] and "--ratio" not in args
-    assert args[-2:] == ["--grid", "temperature"]
-    # The panel's Latent Coding: auto is the CLI's default, anything else is passed on.
-    for choice, bits in (("plain", "plain"), ("1.5", 1.5), ("3", 3.0)):
-        args = compress_args("in.raw", "out.nvol", 100, 30, "cpu", latent_bits=choice)
-        assert args[-2:] == ["--latent-bits", choice] and build_parser().parse_args(args).latent_bits == bits
 
 
 def test_job_reports_progress_then_done(tmp_path):
@@ -68,7 +40,7 @@ def test_job_reports_progress_then_done(tmp_path):
     seen = []
     job = TrainingJob(fake(output=str(out))).start()
     result = job.wait(interval=0.01, on_progress=lambda j: seen.append((j.fraction, j.status)))
-    assert result["event"] == "done" and result["epochs"] == 5 and result["output"] == str(out)
+    assert result.epochs == 5 and result.output == str(out)
     assert out.read_bytes() == b"fake asset"
     assert [f for f, _ in seen] == pytest.approx([0.2, 0.4, 0.6, 0.8, 1.0])
     assert seen[-1][1].startswith("epoch 5/5 · 25.0 dB")
@@ -85,7 +57,7 @@ def test_cancel_stops_early_and_still_gets_the_saved_model(tmp_path):
     assert job.last_progress is not None
     job.cancel()
     result = job.wait(interval=0.01)
-    assert result["stopped"] == "cancelled" and result["epochs"] < 100000
+    assert result.stopped == "cancelled" and result.epochs < 100000
     assert job.cancelled and out.is_file()
 
 

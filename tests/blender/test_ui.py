@@ -3,12 +3,11 @@ checked against the real RNA (tests/support/drawing.py), and show what they shou
 from __future__ import annotations
 
 import importlib
-import sys
 from types import SimpleNamespace
 
 import pytest
 
-from support.blender import FAKE_CLI, MODULE, bpy, data_file
+from support.blender import MODULE, bpy, data_file, fake_training_command
 from support import drawing
 
 pytestmark = pytest.mark.blender
@@ -29,7 +28,7 @@ def draw_panels(context) -> dict[str, drawing.Layout]:
 
 def draw_preferences(context) -> drawing.Layout:
     prefs = addon_module("preferences")
-    return drawing.draw(bpy, prefs.NeuvolPreferences, context, prefs.preferences())
+    return drawing.draw(bpy, prefs.NeuvolPreferences, context, addon_module("package").preferences())
 
 
 def test_the_stand_in_layout_catches_what_blender_would_reject(blank):
@@ -65,11 +64,10 @@ def test_panels_through_import_training_and_result(blank, tmp_path):
 
     ops_compress, training, jobs = addon_module("operators.compress"), addon_module("jobs.training_process"), addon_module("jobs")
     obj.neuvol.latent_coding = "1.5"  # the panel's choice reaches the CLI (a raw source: every Blender has it)
-    chosen = ops_compress.training_args(obj, str(tmp_path / "a.nvol"), 50, 5, "cpu", 0, tmp_path)[1]
+    chosen = ops_compress.training_args(obj, str(tmp_path / "a.nvol"), ops_compress.object_settings(obj), tmp_path)[1]
     assert chosen[chosen.index("--latent-bits") + 1] == "1.5"
     obj.neuvol.latent_coding = "auto"
-    args = training.compress_args("vol.raw", str(tmp_path / "a.nvol"), 50, 5, "cpu")
-    work = training.TrainingJob([sys.executable, str(FAKE_CLI), *args, "--epochs", "100000", "--delay", "0.01"])
+    work = training.TrainingJob(fake_training_command(str(tmp_path / "a.nvol"), "--epochs", "100000", "--delay", "0.01"))
     job = jobs.start(ops_compress.track(obj, work))
     try:
         while work.last_progress is None:
@@ -91,7 +89,7 @@ def test_panels_through_import_training_and_result(blank, tmp_path):
 
 
 def test_preferences_show_the_training_python_check(blank, tmp_path):
-    prefs = addon_module("preferences").preferences()
+    prefs = addon_module("package").preferences()
     training_python = addon_module("jobs.training_python")
     before = prefs.python_path
     try:

@@ -71,7 +71,7 @@ class Session:
             if layout is not None:
                 drawn[cls.__name__] = layout.texts()
         prefs = self.ext("addon.preferences")
-        drawn["preferences"] = drawing.draw(bpy, prefs.NeuvolPreferences, context, prefs.preferences()).texts()
+        drawn["preferences"] = drawing.draw(bpy, prefs.NeuvolPreferences, context, self.ext("addon.package").preferences()).texts()
         return drawn
 
     # -------------------------------------------------------------------------------- steps
@@ -111,7 +111,7 @@ class Session:
                 "openvdb": self.ext("addon.compat").openvdb_status()[0], "notes": self.ext("addon.compat").notes()}
 
     def preferences(self):
-        prefs = self.ext("addon.preferences").preferences()
+        prefs = self.ext("addon.package").preferences()
         tp = self.ext("addon.jobs.training_python")
         first = self.draw_everything()["preferences"]
         check(any("Not checked yet" in t for t in first), f"preferences before a check: {first}")

@@ -13,7 +13,8 @@ def fake_backend(sampler=None, renderer=None, status=(True, "Fake GPU (sm_90)"),
     def missing(_asset):
         raise AssertionError(f"{name}: this test gave no factory for it")
 
-    backends.register(backends.Backend(name, lambda: status, sampler or missing, renderer or missing), first=True)
+    backends.register(backends.Backend(name, name, "a stand-in GPU backend", lambda: status, sampler or missing,
+                                       renderer or missing), first=True)
     try:
         yield name
     finally:

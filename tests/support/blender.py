@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -40,6 +41,14 @@ def data_file(name: str) -> Path:
 def core_module(name: str):
     """The installed extension's own copy of a core submodule."""
     return importlib.import_module(f"{MODULE}.core.{name}")
+
+
+def fake_training_command(output: str, *extra: str, source: str = "vol.raw") -> list[str]:
+    """The stand-in CLI (fake_cli.py) run as the add-on runs the real one, with the arguments
+    the add-on would pass for a 1:50, 5 s CPU run (core/cli/arguments.compress_argv)."""
+    settings = core_module("pipeline.settings").CompressSettings(ratio=50.0, time_limit=5.0, device="cpu")
+    argv = core_module("cli.arguments").compress_argv(source, output, settings, snapshot_every=3.0)
+    return [sys.executable, str(FAKE_CLI), *argv, *extra]
 
 
 def require_openvdb() -> None:
