@@ -1,14 +1,14 @@
 """fV-SRN against the baselines at equal compression ratio.
 
     python benchmarks/compression.py [--volumes engine bonsai ...] [--ratios 30 100 300]
-        [--time-limit 300] [--out benchmarks/results] [--baselines-only] [--methods ...]
+        [--time-limit 300] [--out benchmarks/results/compression/300s] [--baselines-only] [--methods ...]
 
 For every volume and target ratio each method gets the same byte budget, voxel bytes of the
 source in its own dtype / ratio, and is scored with the same PSNR (baselines.psnr) on its
 reconstruction at voxel centres; fV-SRN is scored on its asset as saved, decoded by the numpy
 evaluator. fV-SRN runs as `fv-srn` (the default: rate-trained grids, bits per value chosen by the
 rate–distortion search) and, on request, `fv-srn plain` (8-bit grids without a rate term, asset
-format 1's method). Prints a markdown table and writes results.md, results.json and results.png (into --out).
+format 1's method). Prints a markdown table and writes it, the rows as JSON and a plot into --out.
 """
 from __future__ import annotations
 
@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--volumes", nargs="+", default=DEFAULT_VOLUMES)
     parser.add_argument("--ratios", nargs="+", type=float, default=[30.0, 100.0, 300.0])
     parser.add_argument("--time-limit", type=float, default=300.0, help="seconds per fV-SRN run")
-    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
+    parser.add_argument("--out", type=Path, help="default: benchmarks/results/compression/<time limit>s")
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
     parser.add_argument("--baselines-only", action="store_true", help="skip fV-SRN")
     parser.add_argument("--methods", nargs="+", choices=[*FVSRN_METHODS, *BASELINES],
@@ -153,6 +153,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--previous", type=Path,
                         help="results.json of an earlier run: its rows are kept and not run again")
     args = parser.parse_args(argv)
+    args.out = args.out or REPO / "benchmarks" / "results" / "compression" / f"{args.time_limit:g}s"
 
     methods = args.methods or [FVSRN, *BASELINES]
     if args.baselines_only:

@@ -1,7 +1,7 @@
 """Where one volume's quality stops: the grid's bits, its bytes, the network, or the training time.
 
     python benchmarks/limit.py [--volume heptane] [--ratio 100] [--time-limit 300]
-        [--runs NAME ...] [--out benchmarks/results_limit/VOLUME_RATIO]
+        [--runs NAME ...] [--out benchmarks/results/limit/VOLUME_RATIO]
 
 When fV-SRN misses a target at a ratio (heptane: 36 dB at 1:100 where 40 was asked), the
 rate–distortion search has only chosen among grid bit depths and feature counts. This runs the
@@ -15,8 +15,8 @@ fV-SRN (its asset as saved, decoded, PSNR at every voxel):
   budget: whether the network is;
 - three times the training time, at the ratio (with the search) and at the larger budget.
 
-Runs one after another (each needs the whole CPU); results.json is written after every run, so
-`--runs` can resume an interrupted one. Prints a markdown table and writes results.md.
+Runs one after another (each needs the whole CPU); the rows are written after every run, so
+`--runs` can resume an interrupted one. Prints a markdown table and writes it into --out.
 """
 from __future__ import annotations
 
@@ -72,9 +72,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--time-limit", type=float, default=300.0)
     parser.add_argument("--runs", nargs="+", choices=[r.name for r in RUNS], help="subset (default: all)")
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    parser.add_argument("--out", type=Path, help="default: benchmarks/results_limit/VOLUME_RATIO")
+    parser.add_argument("--out", type=Path, help="default: benchmarks/results/limit/VOLUME_RATIO")
     args = parser.parse_args(argv)
-    args.out = args.out or REPO / "benchmarks" / "results_limit" / f"{args.volume}_{args.ratio:g}"
+    args.out = args.out or REPO / "benchmarks" / "results" / "limit" / f"{args.volume}_{args.ratio:g}"
 
     args.out.mkdir(parents=True, exist_ok=True)
     results = args.out / "results.json"

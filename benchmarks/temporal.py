@@ -1,7 +1,7 @@
 """A whole smoke sequence in one asset (paper sec. 8) against two ways to do without one.
 
     python benchmarks/temporal.py [--ratio 200] [--keyframe-every 10] [--train-every 2]
-        [--time-limit 300] [--time-encoding latent] [--out benchmarks/results]
+        [--time-limit 300] [--time-encoding latent] [--out benchmarks/results/temporal]
 
 On ../shared/data/sequences/smoke_plume (60 VDB frames), every method gets the same bytes
 (all frames' source voxel bytes / ratio) and is scored per frame with one PSNR convention: over
@@ -92,7 +92,7 @@ def main() -> int:
     ap.add_argument("--frames", help="a subset of frames (A-B[:STEP]) for a quick check")
     ap.add_argument("--no-per-frame", action="store_true", help="skip the per-frame assets (half the run time)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=str(REPO / "benchmarks" / "results"))
+    ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "temporal"))
     args = ap.parse_args()
 
     seq = read_sequence(args.pattern, frames=parse_frames(args.frames) if args.frames else None)

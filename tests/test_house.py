@@ -1,6 +1,7 @@
 """The house rules of docs/architecture.md that a machine can check, so they stay true.
 
-- Imports go one way: the modules of core/ and addon/ import each other without a circle.
+- Imports go one way: the modules of core/ and addon/ import each other without a circle, and
+  each package imports only the packages below it in LAYERS (docs/architecture.md).
 - A function-level import is for a heavy dependency a caller may not need (PyTorch, numba and the
   modules built on them, CUDA, image codecs, SciPy), never to step around a circle, and says why
   on its line or in a comment heading its group of imports.
@@ -19,6 +20,14 @@ PACKAGES = ("core", "addon")
 # scikit-image and Pillow in Blender's Python; OpenVDB in some Pythons, found at run time).
 HEAVY = {"torch", "numba", "llvmlite", "cuda", "OpenEXR", "PIL", "skimage", "scipy", "openvdb", "pyopenvdb",
          "matplotlib"}
+
+
+# Bottom to top: a package may import those before it, never one after it (addon/ sits on core/).
+LAYERS = ("core.errors", "core.paths", "core.environment", "core.util", "core.volume", "core.model", "core.asset",
+          "core.cpu_kernels", "core.render", "core.evaluation", "core.backends", "core.train", "core.pipeline",
+          "core.cli", "core", "addon.package", "addon.compat", "addon.handlers", "addon.reporting", "addon.scene",
+          "addon.jobs", "addon.render", "addon.properties", "addon.preferences", "addon.operators", "addon.ui",
+          "addon")
 
 
 def _modules() -> dict[str, Path]:
@@ -120,6 +129,21 @@ def test_imports_go_one_way():
         if v not in index:
             visit(v)
     assert circles == [], circles
+
+
+def _layer(module: str) -> int:
+    """The index in LAYERS of the package (or top-level module) `module` belongs to."""
+    parts = module.split(".")
+    for n in (2, 1):
+        if ".".join(parts[:n]) in LAYERS:
+            return LAYERS.index(".".join(parts[:n]))
+    raise AssertionError(f"{module} is in no layer of LAYERS")
+
+
+def test_packages_import_downward():
+    upward = [f"{m} imports {o}" for m in MODULES for _, t, _ in _imports(m)
+              if (o := _ours(t)) not in (None, m) and _layer(o) > _layer(m)]
+    assert upward == [], "\n".join(upward)
 
 
 def test_function_level_imports_are_heavy_and_say_why():

@@ -408,7 +408,7 @@ def compress_sequence(seq, settings: CompressSettings, progress: Callable | None
     keys = keyframe_times(frames, settings.keyframe_every)
     trained = training_frames(frames, settings.train_every, keys)
     cfg = settings.network
-    if cfg.time_encoding == "none":  # direct: +0.4 dB on unseen frames in benchmarks/temporal_results.md
+    if cfg.time_encoding == "none":  # direct: +0.4 dB on unseen frames in benchmarks/results/temporal/results.md
         cfg = replace(cfg, time_encoding="direct")
     limit = target_bytes(settings, seq.nbytes)
     if limit is not None:

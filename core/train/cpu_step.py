@@ -2,7 +2,7 @@
 (core/cpu_kernels/train_step.py), the gradients handed to PyTorch's optimiser as the parameters' `.grad`.
 
 Autograd's step is a chain of memory-bound passes over the batch (the latent scatter, the
-gather, element-wise products: ~85 % of its time, benchmarks/results/cpu.md); here each tile of
+gather, element-wise products: ~85 % of its time, benchmarks/results/cpu/results.md); here each tile of
 samples stays in cache from the encoding to its gradients. PyTorch keeps everything around the
 step — the parameters, Adam, the schedule, checkpoints, the all-reduce of a distributed run — so
 the trainer's semantics do not depend on which step runs.

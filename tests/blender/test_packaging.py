@@ -1,6 +1,7 @@
 """The extension builds with Blender's builder, installs, enables and re-registers cleanly."""
 from __future__ import annotations
 
+import subprocess
 import zipfile
 from pathlib import Path
 
@@ -12,8 +13,12 @@ pytestmark = pytest.mark.blender
 
 
 def test_zip_holds_the_extension_and_no_development_files(extension_zip):
+    """Every tracked file of the package's code and sources, and nothing of the development tree
+    (the manifest's [build] exclusions)."""
     names = zipfile.ZipFile(extension_zip).namelist()
-    assert {"blender_manifest.toml", "__init__.py", "addon/__init__.py", "core/asset/format.py"} <= set(names)
+    shipped = subprocess.run(["git", "ls-files", "core", "addon", "cuda", "glsl"], cwd=ROOT, capture_output=True,
+                             text=True, check=True).stdout.split()
+    assert sorted({"blender_manifest.toml", "__init__.py", *shipped} - set(names)) == []
     for name in names:
         top = name.split("/")[0]
         assert top not in {"tests", "tools", "examples", "benchmarks", "docs", ".venv", ".git", ".ci",

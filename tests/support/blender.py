@@ -44,7 +44,7 @@ def core_module(name: str):
 
 
 def fake_training_command(output: str, *extra: str, source: str = "vol.raw") -> list[str]:
-    """The stand-in CLI (fake_cli.py) run as the add-on runs the real one, with the arguments
+    """The stand-in CLI (tests/blender/fake_cli.py) run as the add-on runs the real one, with the arguments
     the add-on would pass for a 1:50, 5 s CPU run (core/cli/arguments.compress_argv)."""
     settings = core_module("pipeline.settings").CompressSettings(ratio=50.0, time_limit=5.0, device="cpu")
     argv = core_module("cli.arguments").compress_argv(source, output, settings, snapshot_every=3.0)

@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
 # GPU check of the CUDA backend, for a bare machine with an NVIDIA GPU and the working tree
-# (the device README: run from the repo root, e.g. `bash benchmarks/gpu_check.sh`).
+# (the device README: run from the repo root, e.g. `bash tests/gpu/gpu_check.sh`).
 # Uses the machine's python3 (it has torch with CUDA, numpy, scipy, numba, cuda-bindings);
 # wheels in .whl/ (carried with the tree) are installed first when present.
 # Steps: NVRTC compile of the variants it runs (cached per run), point sampling vs the numpy
 # evaluator, CUDA vs CPU images, fused kernel vs PyTorch fp32/fp16, 1024² DVR frame times.
 # Budget ~8 minutes; exit status 1 when a correctness threshold is missed.
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 export PYTHONUNBUFFERED=1
 PY=${PYTHON:-python3}
 if compgen -G ".whl/*.whl" > /dev/null; then
@@ -22,4 +22,4 @@ export OUT=${OUT:-/tmp/neuvol-gpu-check}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader || true
 "$PY" -c "import numpy, cuda.bindings, torch; print('numpy', numpy.__version__, 'cuda-bindings', cuda.bindings.__version__, 'torch', torch.__version__, 'cuda', torch.cuda.is_available())"
-exec timeout 540 "$PY" benchmarks/gpu_check.py
+exec timeout 540 "$PY" tests/gpu/gpu_check.py

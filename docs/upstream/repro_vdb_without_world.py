@@ -1,6 +1,6 @@
 """Blender 5.0 renders a VDB Volume object invisible in a scene without a World (Cycles).
 
-    python tools/repro_vdb_without_world.py [VDB]      # in an environment with the PyPI bpy
+    python docs/upstream/repro_vdb_without_world.py [VDB]      # in an environment with the PyPI bpy
 
 A 32^3 grid of density 1 (written with Blender's own OpenVDB module when no VDB is given) is
 looked at through an orthographic camera along z; the Volume object spans a unit box, Principled

@@ -1,4 +1,4 @@
-"""GPU check of the CUDA backend (run by benchmarks/gpu_check.sh on a machine with an NVIDIA GPU).
+"""GPU check of the CUDA backend (run by tests/gpu/gpu_check.sh on a machine with an NVIDIA GPU).
 
 1. point sampling vs the numpy/numba evaluator (max error <= 1e-2 of the range), gradients too;
 2. CUDA images vs the CPU renderer on the same asset and camera (max |ΔRGBA| <= 2e-2, PSNR >= 40 dB);
