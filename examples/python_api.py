@@ -1,7 +1,7 @@
 """neuvol from Python, for scripts and notebooks: a time-varying smoke cache in one asset, sampled
 and rendered at a time between two source frames.
 
-    python examples/python_api.py [--pattern smoke_####_64x96x64.vdb] [--frames 20-29] [--time-limit 60] [--out DIR]
+    python examples/python_api.py [--pattern smoke_####_64x96x64.vdb] [--frames 20-29] [--time-limit 60 | --epochs N] [--out DIR]
 
 read a VDB sequence -> compress it into one asset (training needs torch) -> save it -> per-frame
 PSNR -> decode frame 23.5 (between two source frames) to a VDB -> point-sample it -> render it
@@ -34,7 +34,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pattern", default=str(PLUME))
     ap.add_argument("--frames", default="20-29")
-    ap.add_argument("--time-limit", type=float, default=60.0)
+    ap.add_argument("--time-limit", type=float, default=60.0, help="seconds of training")
+    ap.add_argument("--epochs", type=int, help="train this many epochs instead (the same asset on any machine)")
     ap.add_argument("--time", type=float, default=23.5, help="the time to decode and render, in source frames")
     ap.add_argument("--out", default="out/python_api")
     args = ap.parse_args()
@@ -43,7 +44,9 @@ def main() -> None:
 
     seq = read_sequence(args.pattern, frames=parse_frames(args.frames))
     print(f"{len(seq.frames)} frames in a {'x'.join(map(str, seq.dims))} box, {seq.nbytes / 1e6:.1f} MB of voxels")
-    result = compress_sequence(seq, CompressSettings(ratio=100, time_limit=args.time_limit, keyframe_every=5),
+    settings = CompressSettings(ratio=100, time_limit=None if args.epochs else args.time_limit, epochs=args.epochs,
+                                keyframe_every=5)
+    result = compress_sequence(seq, settings,
                                progress=lambda p: print(f"  epoch {p.epoch}: {p.psnr_db:.2f} dB", end="\r"))
     path = out / "plume.nvol"
     save_asset(result.asset, path)

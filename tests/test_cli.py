@@ -190,9 +190,9 @@ def test_interrupt_keeps_the_best_model_and_reports_done(tmp_path, shared_data, 
          "--ratio", "5", "--time-limit", "600", "--progress", "jsonl"],
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     with _killed_on_failure(proc):
-        first = json.loads(_readline(proc, timeout=120))
+        first = json.loads(_readline(proc, timeout=600))
         while first["event"] == "phase":  # load, train: then the first epoch's progress
-            first = json.loads(_readline(proc, timeout=120))
+            first = json.loads(_readline(proc, timeout=600))
         assert first["event"] == "progress" and first["epoch"] == 1
         for _ in range(times):
             if how == "sigint":
@@ -201,7 +201,7 @@ def test_interrupt_keeps_the_best_model_and_reports_done(tmp_path, shared_data, 
                 proc.stdin.write("stop\n")
                 proc.stdin.flush()
             time.sleep(0.05)
-        rest, err = proc.communicate(timeout=120)
+        rest, err = proc.communicate(timeout=600)
     records = [json.loads(line) for line in rest.splitlines()]
     assert proc.returncode == 0, err
     done = records[-1]

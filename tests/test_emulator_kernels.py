@@ -194,6 +194,7 @@ def test_fp16_accumulation_images(shared_data, device):
     compare_render(device, trained(shared_data), fp32_accum=False, shading=True, gradient_method="adjoint")
 
 
+@pytest.mark.slow  # a minute: the 128-wide network on the emulated device (its samples are checked by default)
 def test_wide_network_image(shared_data, device):
     compare_render(device, trained(shared_data, 128, 2), size=(24, 16), shading=True, gradient_method="adjoint")
 

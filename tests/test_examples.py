@@ -3,8 +3,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 from support.requirements import require_module
 
 from neuvol.core.volume.files import read_volume
@@ -16,7 +14,7 @@ def test_python_api_example_compresses_decodes_and_renders(shared_data, tmp_path
     require_module("torch")
     pattern = shared_data / "sequences/smoke_plume/vdb/smoke_####_64x96x64.vdb"
     run = subprocess.run([sys.executable, str(ROOT / "examples/python_api.py"), "--pattern", str(pattern),
-                          "--frames", "20-27", "--time-limit", "2", "--time", "21.5", "--out", str(tmp_path)],
+                          "--frames", "20-27", "--epochs", "2", "--time", "21.5", "--out", str(tmp_path)],
                          capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     assert "frame 27:" in run.stdout and "written at time 21.5" in run.stdout

@@ -89,6 +89,7 @@ def engine_crop(shared_data):
     return Volume(np.ascontiguousarray(v.data[z - 32:z + 32, y - 32:y + 32, x - 32:x + 32]))
 
 
+@pytest.mark.slow  # a minute: two engine trainings
 def test_rate_training_beats_plain_8bit_at_the_same_budget(shared_data):
     """The whole engine CT at 1:100, 30 epochs each: the rate-trained grid (1.5 coded bits per
     value) holds 37x37x18 texels where the 8-bit grid holds 22x21x10, in files within 10 % of

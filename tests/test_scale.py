@@ -192,7 +192,8 @@ def _write_big_uint8(path: Path, n: int) -> None:
     path.with_suffix(".npy").unlink()
 
 
-@pytest.mark.parametrize("n", [pytest.param(384, id="384^3"), pytest.param(640, id="640^3", marks=pytest.mark.slow)])
+@pytest.mark.slow  # half a minute (384^3) to minutes (640^3): a scan written, then trained once
+@pytest.mark.parametrize("n", [pytest.param(384, id="384^3"), pytest.param(640, id="640^3")])
 def test_a_large_uint8_scan_trains_in_about_its_own_size(tmp_path, n):
     """Peak memory = what PyTorch and numba take + the source (mapped, in uint8) + a bounded
     rest. Before: a float32 normalised copy, a float32 decode and their temporaries came on top
@@ -214,6 +215,7 @@ def test_a_large_uint8_scan_trains_in_about_its_own_size(tmp_path, n):
 
 @pytest.mark.skipif(shutil.which("torchrun", path=os.path.dirname(sys.executable)) is None,
                     reason="torchrun not beside this Python")
+@pytest.mark.slow  # a minute: three trainings, two of them in two processes
 def test_two_processes_train_one_asset_as_well_as_one(tmp_path, shared_data):
     """torchrun with 2 CPU processes (gloo), each on half of the frames, against one process
     with the same steps and total samples: the same quality within the spread two seeds of the

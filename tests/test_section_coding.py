@@ -2,7 +2,7 @@
 a grid can have, the coded size near the entropy, and hostile streams refused in one line."""
 import json
 import struct
-import time
+import tracemalloc
 import zlib
 
 import numpy as np
@@ -79,12 +79,18 @@ def hostile_streams():
 
 @pytest.mark.parametrize("case", sorted(hostile_streams()))
 def test_hostile_stream_is_a_one_line_error(case):
+    """Refused with one line, and before doing work the stream cannot justify: the table bomb's
+    10 MB of zeros are never inflated (memory, not seconds, so a busy machine cannot fail it)."""
     blob = hostile_streams()[case]
-    start = time.perf_counter()
-    with pytest.raises(NeuvolError) as e:
-        sc.decode(blob, 4, 5000)
+    tracemalloc.start()
+    try:
+        with pytest.raises(NeuvolError) as e:
+            sc.decode(blob, 4, 5000)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
     assert "\n" not in str(e.value)
-    assert time.perf_counter() - start < 2.0
+    assert peak < 4 * len(blob) + (1 << 20), peak
 
 
 def coded_asset() -> Asset:

@@ -1,8 +1,12 @@
 #!/usr/bin/env bash
-# The test suite (fast default; add `-m slow` for the long tests). Sets up .venv/ first, and the
-# Mesa EGL libraries the headless Blender GPU-drawing test needs (installed when run as root with
-# apt, as in CI). In CI (CI=true) the Blender tests also run in bpy 4.2 and 4.5
-# (tools/release_envs.py); NEUVOL_BLENDERS=4.2,4.5 (or all) does the same locally.
+# The test suite. Sets up .venv/ first, and the Mesa EGL libraries the headless Blender
+# GPU-drawing test needs (installed when run as root with apt, as in CI).
+#
+# By default the fast suite in bpy 5.0 (pyproject's `-m 'not slow'`: about ten minutes on 2 cores).
+# In CI (CI=true) the full run: the slow tests too (the release zip installed in bpy 4.2, 4.5 and
+# 5.0, the emulator's whole kernel matrix, the 100k-asset fuzz, the long trainings), and
+# tests/blender again in bpy 4.2 and 4.5 (tools/release_envs.py). NEUVOL_BLENDERS=4.2,4.5 (or all)
+# runs the older Blenders locally; pytest arguments pass through (`-m slow`, a test path, ...).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$root/tools/bootstrap.sh"
@@ -13,8 +17,10 @@ if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 \
         || echo "neuvol: could not install Mesa EGL; the GPU drawing test will fail" >&2
 fi
 cd "$root"
+full=()
+[ "${CI:-}" = true ] && full=(-m "")  # every test, slow ones included (a later -m of the caller wins)
 status=0
-"$root/.venv/bin/python" -m pytest "$@" || status=$?
+"$root/.venv/bin/python" -m pytest "${full[@]}" "$@" || status=$?
 # The Blender tests again in the older Blenders the manifest promises (the main run has bpy 5.0):
 # all of them in CI, or those NEUVOL_BLENDERS names (e.g. 4.2,4.5 or all).
 chosen="${NEUVOL_BLENDERS:-$([ "${CI:-}" = true ] && echo all || echo 5.0)}"
@@ -23,6 +29,6 @@ for series in ${chosen//,/ }; do
     [ "$series" = 5.0 ] && continue
     python="$("$root/.venv/bin/python" "$root/tools/release_envs.py" "dev-blender-$series")"
     echo "neuvol: tests/blender in bpy $series ($python)" >&2
-    "$python" -m pytest -p no:cacheprovider tests/blender "$@" || status=$?
+    "$python" -m pytest -p no:cacheprovider "${full[@]}" tests/blender "$@" || status=$?
 done
 exit $status

@@ -109,7 +109,7 @@ def fuel_asset(tmp_path_factory) -> Path:
 
     raw = data_file("fuel_64x33x32_uint8.raw")
     data = np.fromfile(raw, dtype=np.uint8).reshape(32, 33, 64)
-    result = compress(Volume(data, source=str(raw)), CompressSettings(ratio=4, epochs=1, time_limit=3, threads=2))
+    result = compress(Volume(data, source=str(raw)), CompressSettings(ratio=4, epochs=1, threads=2))
     path = tmp_path_factory.mktemp("assets") / "fuel.nvol"
     save_asset(result.asset, path)
     return path

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib
 import shutil
+import threading
 import time
 from types import SimpleNamespace
 
@@ -32,7 +33,7 @@ def fake_training(obj, tmp_path, *extra):
     return addon_module("jobs").start(ops_compress.track(obj, work))
 
 
-def finish(job, timeout=60.0):
+def finish(job, timeout=600.0):
     """Run the timer until the job has ended (what Blender's event loop does)."""
     jobs = addon_module("jobs")
     deadline = time.monotonic() + timeout
@@ -60,7 +61,7 @@ def test_a_renamed_object_gets_its_result(blank, tmp_path):
 
 def test_deleting_the_object_ends_the_job_without_harm(blank, tmp_path, capsys):
     obj = imported(blank)
-    job = fake_training(obj, tmp_path, "--epochs", "1000", "--delay", "0.005")
+    job = fake_training(obj, tmp_path, "--epochs", "20", "--delay", "0.01")
     bpy.data.objects.remove(obj)
     finish(job)
     assert (tmp_path / "fuel.nvol").is_file()  # the process still saved its model
@@ -109,7 +110,7 @@ def test_two_cancels_keep_the_best_model_with_the_real_cli(blank, tmp_path):
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "scene.blend"))
     assert bpy.ops.neuvol.compress(ratio=4, time_limit=120, device="cpu", wait=False) == {"FINISHED"}
     job = jobs.job_of(obj, "Training")
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 600  # a bound for a hung child only: a busy machine takes what it takes
     while job.work.last_progress is None and time.monotonic() < deadline:
         job.work.poll()
         time.sleep(0.05)
@@ -117,7 +118,7 @@ def test_two_cancels_keep_the_best_model_with_the_real_cli(blank, tmp_path):
     jobs.cancel(job)
     jobs.cancel(job)  # an impatient second click
     bpy.ops.neuvol.cancel_compress()  # and the panel's Cancel
-    finish(job, timeout=120)
+    finish(job, timeout=600)
     s = obj.neuvol
     assert s.status.startswith("stopped early") and (tmp_path / "fuel.nvol").is_file()
     assert s.asset_bytes == (tmp_path / "fuel.nvol").stat().st_size
@@ -284,13 +285,13 @@ def test_a_duplicate_trains_to_its_own_file(blank, tmp_path):
     require_module("torch")
     obj = imported(blank)
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "scene.blend"))
-    assert bpy.ops.neuvol.compress(ratio=4, time_limit=1, device="cpu") == {"FINISHED"}
+    assert bpy.ops.neuvol.compress(ratio=4, epochs=1, device="cpu") == {"FINISHED"}
     original_bytes = (tmp_path / "fuel.nvol").read_bytes()
     copy = obj.copy()  # what Shift+D does to the properties
     blank.scene.collection.objects.link(copy)
     blank.view_layer.objects.active = copy
     assert copy.neuvol.asset_path == obj.neuvol.asset_path
-    assert bpy.ops.neuvol.compress(ratio=4, time_limit=1, device="cpu") == {"FINISHED"}
+    assert bpy.ops.neuvol.compress(ratio=4, epochs=1, device="cpu") == {"FINISHED"}
     name = bpy.path.clean_name(copy.name)  # fuel.001 -> fuel_001
     assert copy.neuvol.asset_path == f"//{name}.nvol" and (tmp_path / f"{name}.nvol").is_file()
     assert (tmp_path / "fuel.nvol").read_bytes() == original_bytes
@@ -371,11 +372,13 @@ def test_a_failing_finish_does_not_stop_the_other_jobs(blank, tmp_path):
     jobs, background = addon_module("jobs"), addon_module("jobs.worker")
     broken = jobs.start(jobs.Job("Rendering", "broken", background.WorkerJob(lambda job: 1),
                                  finish=lambda job, obj: 1 / 0))
-    slow = jobs.start(jobs.Job("Rendering", "slow", background.WorkerJob(lambda job: time.sleep(0.3) or 2),
+    gate = threading.Event()  # the slow job runs until the test lets it end, however slow the machine
+    slow = jobs.start(jobs.Job("Rendering", "slow", background.WorkerJob(lambda job: gate.wait(600) and 2),
                                finish=lambda job, obj: "slow done"))
     broken.work._thread.join()
     assert jobs.tick() is not None  # the broken one is reported and gone, the timer goes on
     assert broken.id not in jobs.JOBS and slow.id in jobs.JOBS
+    gate.set()
     finish(slow)
 
 
@@ -406,7 +409,7 @@ def test_the_viewport_shows_the_training_snapshot_until_the_asset_is_saved(blank
                                                       "--snapshot-from", str(fuel_asset)))
     job = jobs.start(addon_module("operators.compress").track(obj, work))
     snapshot = tmp_path / "fuel.training.nvol"
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 600  # a bound for a hung child only
     while not snapshot.exists() and time.monotonic() < deadline:
         jobs.tick()
         time.sleep(0.02)

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import shutil
 import sys
-import time
 import types
 from pathlib import Path
 
@@ -239,13 +238,12 @@ def test_compress_then_decode_to_a_native_sequence_in_step(blank, smoke_dir, tmp
     assert bpy.ops.neuvol.import_volume(filepath=str(smoke_dir / "smoke_####.vdb"), frames="1-3") == {"FINISHED"}
     obj = blank.active_object
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "scene.blend"))
-    started = time.monotonic()
-    assert bpy.ops.neuvol.compress(ratio=2, time_limit=1, device="cpu") == {"FINISHED"}
+    assert bpy.ops.neuvol.compress(ratio=2, epochs=3, device="cpu") == {"FINISHED"}
     s = obj.neuvol
     asset = storage.load_object_asset(obj)
     assert asset.keyframes == [1.0, 3.0] and asset.header["sequence"]["frames"] == [1, 2, 3]
     assert s.original_bytes == asset.header["source"]["bytes"] and "over 3 frames" in s.status
-    assert time.monotonic() - started < 120
+    assert asset.header["training"]["epochs"] == 3
 
     obj[frames.OFFSET_KEY] = 3.0  # scene frame f shows source frame f + 3
     assert bpy.ops.neuvol.decode_to_volume(resolution=(8, 8, 8)) == {"FINISHED"}

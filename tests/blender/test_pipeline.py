@@ -68,11 +68,11 @@ def test_compress_decode_and_cycles_render(blank, volume_io, tmp_path):
     bpy.ops.neuvol.import_volume(filepath=str(path))
     obj = blank.active_object
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "scene.blend"))
-    assert bpy.ops.neuvol.compress(ratio=4, time_limit=2, device="cpu") == {"FINISHED"}
+    assert bpy.ops.neuvol.compress(ratio=4, epochs=8, device="cpu") == {"FINISHED"}
     s = obj.neuvol
     assert s.asset_path == "//fuel.nvol" and (tmp_path / "fuel.nvol").is_file()
     assert s.asset_bytes == (tmp_path / "fuel.nvol").stat().st_size
-    assert s.achieved_ratio > 3 and s.psnr_db > 5 and s.status.startswith("done")
+    assert s.achieved_ratio > 3 and s.psnr_db > 28 and s.status.startswith("done")
     assert addon_module("jobs").job_of(obj) is None
     # The original is hidden in the viewport after the first asset; renders stay the artist's choice.
     assert s.original.hide_get() and not s.original.hide_render and not s.original.hide_viewport

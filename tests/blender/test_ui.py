@@ -96,13 +96,13 @@ def test_preferences_show_the_training_python_check(blank, tmp_path):
         prefs.python_path = str(tmp_path / "no-python")
         assert any("Not checked yet" in t for t in draw_preferences(blank).texts())
         assert bpy.ops.neuvol.check_training_python() == {"FINISHED"}
-        training_python._checks[training_python.interpreter()].join(timeout=60)
+        training_python._checks[training_python.interpreter()].join(timeout=600)
         shown = draw_preferences(blank).texts()
         assert any(t.startswith("cannot train:") and "no such program" in t for t in shown), shown
         assert training_python.SETUP_HINT in shown
         prefs.python_path = ""  # Blender's own Python: in this test venv it has torch
         assert bpy.ops.neuvol.check_training_python() == {"FINISHED"}
-        training_python._checks[training_python.interpreter()].join(timeout=120)
+        training_python._checks[training_python.interpreter()].join(timeout=600)
         shown = draw_preferences(blank).texts()
         assert any(t.startswith("Python 3.11") and "torch" in t and "numba" in t for t in shown), shown
     finally:

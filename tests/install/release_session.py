@@ -135,9 +135,10 @@ class Session:
               f"the torch-only Training Python cannot train: {train}")
         return results
 
-    def _compress(self, obj, **kwargs):
+    def _compress(self, obj, epochs: int, **kwargs):
+        """Train by epochs, never by time: the same asset however busy the machine is."""
         bpy = self.bpy
-        result = bpy.ops.neuvol.compress(time_limit=self.args.time_limit, device="cpu", **kwargs)
+        result = bpy.ops.neuvol.compress(epochs=epochs, device="cpu", **kwargs)
         s = obj.neuvol
         check(result == {"FINISHED"} and s.status.startswith("done"), f"compress: {result} {s.status!r}")
         return {"status": s.status, "psnr_db": round(s.psnr_db, 2), "ratio": round(s.achieved_ratio, 1),
@@ -154,7 +155,7 @@ class Session:
         drawn = self.draw_everything()
         check({"NEUVOL_PT_main", "NEUVOL_PT_compress", "NEUVOL_PT_look", "NEUVOL_PT_output"} <= set(drawn),
               f"panels drawn: {sorted(drawn)}")
-        facts = self._compress(obj, ratio=4)
+        facts = self._compress(obj, epochs=15, ratio=4)  # 37.5 dB, 2 s
         asset = self.out / "fuel.nvol"
         check(obj.neuvol.asset_path == "//fuel.nvol" and asset.is_file(), f"asset at {obj.neuvol.asset_path}")
         check(facts["psnr_db"] > 25, f"fuel trained to only {facts['psnr_db']} dB")
@@ -177,7 +178,7 @@ class Session:
         check(bpy.ops.neuvol.import_volume(filepath=str(frame), use_sequence=False) == {"FINISHED"}, "VDB import")
         obj = bpy.context.active_object
         check(obj.neuvol.source_grid == "density", f"grid {obj.neuvol.source_grid!r}")
-        facts = self._compress(obj, ratio=20)
+        facts = self._compress(obj, epochs=10, ratio=20)  # 24.0 dB, 2 s
         asset = self.ext("addon.scene.storage").load_object_asset(obj)
         check(asset.header["source"]["name"] == frame.name, f"the asset names {asset.header['source']['name']}")
         check(not any((self.out / "user").rglob("*.npz")), "hand-over files were left behind")
@@ -250,7 +251,7 @@ class Session:
         check(obj.neuvol.source_frame_count == count, f"{obj.neuvol.source_frame_count} frames")
         self.draw_everything()
         obj.neuvol.keyframe_every = 3
-        facts = self._compress(obj, ratio=8)
+        facts = self._compress(obj, epochs=2, ratio=8)
         check(f"over {count} frames" in facts["status"], facts["status"])
         if openvdb:
             check(bpy.ops.neuvol.decode_to_volume(resolution=(8, 12, 8)) == {"FINISHED"}, "sequence decode")
@@ -281,7 +282,6 @@ def main() -> int:
     parser.add_argument("--training-python", required=True)
     parser.add_argument("--data", required=True, help="../shared/data")
     parser.add_argument("--out", required=True, help="an empty folder for the session's files")
-    parser.add_argument("--time-limit", type=float, default=4.0, help="training seconds per compress")
     return Session(parser.parse_args()).run()
 
 

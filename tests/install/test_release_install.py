@@ -12,7 +12,7 @@ import pytest
 from support.release import SERIES, TIMINGS, release_envs
 from support.requirements import require
 
-pytestmark = pytest.mark.install
+pytestmark = [pytest.mark.install, pytest.mark.slow]  # minutes per Blender: CI's full run has it
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parents[2] / "shared" / "data"
