@@ -126,6 +126,7 @@ def test_the_budget_is_never_exceeded(engine_crop, budget, monkeypatch):
     assert load_asset_bytes(r.asset_bytes).grids[0].q.shape[0] == 16
 
 
+@pytest.mark.slow  # half a minute of real proxies; tests/test_rd_search.py drives the rules with a scripted trainer
 def test_search_picks_one_of_its_proxies_and_records_them(engine_crop, tmp_path, capsys):
     from neuvol.core.asset.format import save_asset
     from neuvol.core.cli import main

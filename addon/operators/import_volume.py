@@ -26,7 +26,7 @@ from ...core.errors import NeuvolError
 from ...core.volume.files import DTYPES, parse_raw_name, read_volume, write_volume
 from ...core.volume.sequence import (files_pattern, find_frames, format_frames, is_sequence, parse_frames,
                                      parse_pattern, scan_sequence, sibling_pattern)
-from ...core.volume.volume import Volume, normalised_to_world
+from ...core.volume.volume import DEFAULT_GRID, Volume, normalised_to_world
 from .. import compat, jobs
 from ..jobs.worker import WorkerJob
 from ..package import cache_dir
@@ -98,7 +98,7 @@ def write_preview_vdb(volume, name: str) -> str:
     """The original as a VDB in the unit box, in the file's cache, for a native Volume object."""
     target = cache_dir("previews") / f"{bpy.path.clean_name(name)}_{volume.dims[0]}x{volume.dims[1]}x{volume.dims[2]}.vdb"
     data = np.asarray(volume.data, dtype=np.float32)
-    write_volume(str(target), Volume(data, index_to_world=unit_index_to_world(volume.dims), grid_name="density"))
+    write_volume(str(target), Volume(data, index_to_world=unit_index_to_world(volume.dims)))
     return str(target)
 
 
@@ -393,7 +393,7 @@ class NEUVOL_OT_from_fluid_domain(bpy.types.Operator):
             obj.neuvol.original = domain
             return f"Imported {obj.name}: {len(box.frames)} cached frames ({obj.neuvol.source_frames})"
 
-        return jobs.run(scan_job(domain.name, pattern.text(), frames, place, grid="density"), self, context)
+        return jobs.run(scan_job(domain.name, pattern.text(), frames, place, grid=DEFAULT_GRID), self, context)
 
 
 def fluid_domain(obj):

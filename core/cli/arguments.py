@@ -16,6 +16,7 @@ from ..train.settings import DEVICES, LOSSES, SAMPLINGS
 from ..util.choices import help_text, values
 from ..util.memory import parse_size
 from ..volume.files import DTYPES
+from ..volume.volume import DEFAULT_GRID
 
 PROGRESS = ("bar", "jsonl", "none")
 TIME_ENCODINGS = ("latent", "direct")  # what a sequence may choose; a single volume's is "none"
@@ -27,7 +28,7 @@ def add_volume_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--shape", type=int, nargs=3, metavar=("X", "Y", "Z"), help="dims of a .raw file, x fastest")
     g.add_argument("--dtype", choices=tuple(DTYPES), help="voxel type of a .raw file")
     g.add_argument("--byteorder", choices=("little", "big"), default="little", help="byte order of a .raw file")
-    g.add_argument("--grid", help="VDB grid name (default: density, or the only float grid)")
+    g.add_argument("--grid", help=f"VDB grid name (default: {DEFAULT_GRID}, or the only float grid)")
 
 
 def add_frames_argument(p) -> None:

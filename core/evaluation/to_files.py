@@ -20,7 +20,7 @@ import numpy as np
 from ..asset.format import Asset
 from ..errors import NeuvolError
 from ..volume.files import EXTENSIONS, read_volume, write_volume
-from ..volume.volume import Volume
+from ..volume.volume import DEFAULT_GRID, Volume
 from .evaluator import decode_normalised
 
 
@@ -36,7 +36,7 @@ def box_index_to_world(asset: Asset, dims: tuple[int, int, int]) -> np.ndarray:
 
 def write_decoded(asset: Asset, outputs: list[tuple[Path, float | None]], dims: tuple[int, int, int] | None = None,
                   *, dtype: str = "float32", normalised: bool = False, index_to_world: np.ndarray | None = None,
-                  grid_name: str = "density", sampler=None,
+                  grid_name: str = DEFAULT_GRID, sampler=None,
                   progress: Callable[[int, int], None] | None = None) -> None:
     """Decode the asset at each (file, time) and write the files (.raw, .npy, .vdb).
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import NeuvolError
 from ..util.atomic import atomic_write
-from .volume import Volume
+from .volume import DEFAULT_GRID, Volume
 
 EXTENSIONS = (".raw", ".npy", ".npz", ".vdb")
 """The volume file types neuvol reads and writes."""
@@ -368,7 +368,7 @@ def _read_vdb(p: Path, grid_name: str | None, allow_empty: bool = False) -> Volu
     available = ", ".join(f"'{g.name}' ({g.valueTypeName})" for g in headers) or "none"
     scalar = [g for g in headers if _grid_kind(vdb, g) is not None]
     if grid_name is None:
-        named = [g for g in scalar if g.name == "density"]
+        named = [g for g in scalar if g.name == DEFAULT_GRID]
         if named:
             chosen = named[0]
         elif len(scalar) == 1:
@@ -448,7 +448,7 @@ def write_volume(
     data_or_volume: Volume | np.ndarray,
     *,
     index_to_world: np.ndarray | None = None,
-    grid_name: str = "density",
+    grid_name: str = DEFAULT_GRID,
 ) -> None:
     """Write a (Z, Y, X) volume atomically: an existing file is replaced whole or left untouched.
 

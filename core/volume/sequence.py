@@ -23,7 +23,7 @@ import numpy as np
 
 from ..errors import NeuvolError
 from .files import EXTENSIONS, read_volume
-from .volume import Volume, normalised_to_world
+from .volume import DEFAULT_GRID, Volume, normalised_to_world
 
 _HASHES = re.compile(r"#+")
 _PRINTF = re.compile(r"%(0?)(\d*)d")
@@ -236,7 +236,7 @@ class VolumeSequence:
     frames: list[int]
     index_to_world: np.ndarray
     source: str
-    grid_name: str = "density"
+    grid_name: str = DEFAULT_GRID
     frame_bytes: list[int] = field(default_factory=list)
     paths: list[Path] = field(default_factory=list)
 

@@ -11,6 +11,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+DEFAULT_GRID = "density"
+"""The grid a volume is read from and written as when none is named: what Blender's smoke caches
+and Volume objects call their density, so what we write shows as Blender's own."""
+
+
 @dataclass
 class Volume:
     """A dense scalar volume.
@@ -26,7 +31,7 @@ class Volume:
     data: np.ndarray
     index_to_world: np.ndarray = field(default_factory=lambda: np.eye(4))
     source: str = ""
-    grid_name: str = "density"
+    grid_name: str = DEFAULT_GRID
 
     @property
     def dims(self) -> tuple[int, int, int]:

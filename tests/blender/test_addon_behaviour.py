@@ -108,7 +108,7 @@ def test_two_cancels_keep_the_best_model_with_the_real_cli(blank, tmp_path):
     jobs = addon_module("jobs")
     obj = imported(blank)
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "scene.blend"))
-    assert bpy.ops.neuvol.compress(ratio=4, time_limit=120, device="cpu", wait=False) == {"FINISHED"}
+    assert bpy.ops.neuvol.compress(ratio=4, time_limit=60, device="cpu", wait=False) == {"FINISHED"}
     job = jobs.job_of(obj, "Training")
     deadline = time.monotonic() + 600  # a bound for a hung child only: a busy machine takes what it takes
     while job.work.last_progress is None and time.monotonic() < deadline:

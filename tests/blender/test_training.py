@@ -113,6 +113,25 @@ def test_handed_modules_fill_gaps_only(tmp_path):
     assert event["handed"] == "site" and str(site) not in event["json"]
 
 
+def test_the_bootstraps_neighbours_never_shadow_a_module(tmp_path):
+    """The bootstrap is run by path, so Python puts addon/jobs/ first on sys.path: its neighbours
+    (addon/jobs/worker.py, addon/jobs/training_python.py, ...) must not become top-level modules there."""
+    from neuvol.addon.jobs.training_process import BOOTSTRAP, module_command
+
+    root = tmp_path / "pkg"
+    (root / "core").mkdir(parents=True)
+    (root / "__init__.py").write_text("")
+    (root / "core" / "__init__.py").write_text("")
+    (root / "core" / "probe.py").write_text(
+        "import importlib.util, json, sys\n"
+        "print(json.dumps({'worker': importlib.util.find_spec('worker') is not None, 'path': sys.path}))\n")
+    assert (BOOTSTRAP.parent / "worker.py").is_file()
+    out = subprocess.run(module_command(sys.executable, root, "core.probe", []), capture_output=True, text=True,
+                         check=True).stdout
+    seen = json.loads(out)
+    assert not seen["worker"] and str(BOOTSTRAP.parent) not in seen["path"]
+
+
 def test_check_python_reports_what_the_interpreter_imports(tmp_path):
     from neuvol.addon.jobs.training_process import check_python
     from neuvol.core.environment import PYTHON

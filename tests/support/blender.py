@@ -15,6 +15,9 @@ from pathlib import Path
 
 import pytest
 
+from neuvol.core import CompressSettings  # the checkout's core: the extension may not be installed yet
+from neuvol.core.cli.arguments import compress_argv
+
 from .requirements import require, require_module
 
 USER_DIR = tempfile.mkdtemp(prefix="neuvol-blender-user-")
@@ -46,8 +49,7 @@ def core_module(name: str):
 def fake_training_command(output: str, *extra: str, source: str = "vol.raw") -> list[str]:
     """The stand-in CLI (tests/blender/fake_cli.py) run as the add-on runs the real one, with the arguments
     the add-on would pass for a 1:50, 5 s CPU run (core/cli/arguments.compress_argv)."""
-    settings = core_module("pipeline.settings").CompressSettings(ratio=50.0, time_limit=5.0, device="cpu")
-    argv = core_module("cli.arguments").compress_argv(source, output, settings, snapshot_every=3.0)
+    argv = compress_argv(source, output, CompressSettings(ratio=50.0, time_limit=5.0, device="cpu"), snapshot_every=3.0)
     return [sys.executable, str(FAKE_CLI), *argv, *extra]
 
 
