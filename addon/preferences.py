@@ -11,6 +11,7 @@ from . import compat
 from .jobs import training_python
 from .package import ROOT_PACKAGE
 from .render import glsl_backend
+from .scene.storage import EMBED_MAX_KB
 
 
 class NeuvolPreferences(bpy.types.AddonPreferences):
@@ -29,6 +30,15 @@ class NeuvolPreferences(bpy.types.AddonPreferences):
         default="auto",
     )
 
+    keep_rendering_on_errors: bpy.props.BoolProperty(
+        name="Background Renders: Go On Without Failed Volumes", default=False,
+        description="In blender -b, render frames without a neural volume that cannot be rendered (its "
+                    "message is still printed) instead of stopping with exit status 1")
+    embed_max_kb: bpy.props.IntProperty(
+        name="Embed Assets Up To", default=EMBED_MAX_KB, min=0, subtype="UNSIGNED",
+        description="Kibibytes: a trained asset this size or smaller is kept inside the .blend too, so the "
+                    "file renders anywhere on its own (and packs with it); larger ones stay external only")
+
     def draw(self, context):
         layout = self.layout
         col = layout.column()
@@ -46,6 +56,8 @@ class NeuvolPreferences(bpy.types.AddonPreferences):
             if not report.can_train:
                 col.label(text=training_python.SETUP_HINT, icon="INFO")
         layout.prop(self, "render_device")
+        layout.prop(self, "embed_max_kb")
+        layout.prop(self, "keep_rendering_on_errors")
         for note in compat.notes():
             layout.label(text=note, icon="INFO")
 

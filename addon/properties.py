@@ -20,6 +20,7 @@ from .render import viewport
 from .render.native_volume import show_frames, sync_render_visibility
 from .render.selection import FINAL_RENDERS, NATIVE, NEURAL
 from .reporting import notice_once
+from .scene.objects import show_original
 from .scene.storage import sync_embedding
 
 DTYPE_ITEMS = [(d, d, f"{d} voxels") for d in DTYPES]
@@ -36,6 +37,10 @@ def _final_render_changed(self, context):
             show_frames(context.scene, render=False)
         except Exception as e:  # noqa: BLE001 - an update callback must not raise; say why once
             notice_once(f"native volume frame not shown: {e}")
+
+
+def _compare_changed(self, context):
+    show_original(self.id_data, self.compare_original)
 
 
 def _redraw(self, context):
@@ -78,6 +83,10 @@ class NeuvolObjectSettings(bpy.types.PropertyGroup):
                                         description="Native Volume object showing the original")
     decoded: bpy.props.PointerProperty(name="Decoded", type=bpy.types.Object,
                                        description="Native Volume object decoded from the asset")
+    compare_original: bpy.props.BoolProperty(
+        name="Show Original", default=False, update=_compare_changed,
+        description="Render and show the original instead of the neural volume, to compare (exactly one "
+                    "of the two renders)")
 
     # The asset.
     asset_path: bpy.props.StringProperty(name="Asset", subtype="FILE_PATH", options=BLEND_RELATIVE,

@@ -25,10 +25,10 @@ from .. import jobs
 from ..jobs import training_python
 from ..jobs.training_input import TrainingInput, training_input
 from ..jobs.training_process import SNAPSHOT_EVERY_S, TrainingJob, cli_command, format_seconds
-from ..package import ROOT_DIR, ROOT_PACKAGE, cache_dir
+from ..package import ROOT_DIR, ROOT_PACKAGE, cache_dir, preferences
 from ..reporting import reports_errors
-from ..scene.objects import active_neural_object, is_neural, not_editable
-from ..scene.storage import asset_file, default_asset_path, forget_cached, has_asset, sync_embedding
+from ..scene.objects import active_neural_object, is_neural, not_editable, show_original
+from ..scene.storage import EMBED_MAX_KB, asset_file, default_asset_path, forget_cached, has_asset, sync_embedding
 
 
 def object_settings(obj, ratio: float = 0.0, time_limit: float = 0.0, max_bytes: int = -1, epochs: int = 0,
@@ -97,8 +97,9 @@ def track(obj, work: TrainingJob) -> jobs.Job:
 
 
 def _trained(job: jobs.Job, obj, first_asset: bool) -> str:
-    """Record the result on the object (stats, embedded copy); after its first asset the
-    original is hidden in the viewport (not in renders: that is the artist's choice)."""
+    """Record the result on the object (stats, embedded copy). After its first asset exactly one
+    of original and neural renders: the neural; the original is kept, excluded (Show Original
+    compares), and the asset is embedded when it is at most the Embed Assets Up To preference."""
     done = job.work.result
     if obj is None:
         return f"training finished; the asset is saved in {done.output} (its object is gone)"
@@ -108,11 +109,15 @@ def _trained(job: jobs.Job, obj, first_asset: bool) -> str:
     frames = f" over {done.frames} frames ({len(done.keyframes or [])} keyframes)" if done.frames else ""
     s.status = (f"{'stopped early' if job.work.cancelled else 'done'}: {s.psnr_db:.2f} dB{frames}, "
                 f"ratio {s.achieved_ratio:.1f}, {s.asset_bytes} bytes in {format_seconds(s.train_seconds)}")
+    if first_asset:
+        prefs = preferences()
+        limit = (prefs.embed_max_kb if prefs is not None else EMBED_MAX_KB) * 1024
+        s.embed = done.asset_bytes <= limit
     sync_embedding(obj)
     forget_cached(obj)
-    original = s.original
-    if first_asset and original is not None and original.name in bpy.context.view_layer.objects:
-        original.hide_set(True)
+    if first_asset:
+        s.compare_original = False
+        show_original(obj, False)
     return f"{obj.name}: {s.status}"
 
 

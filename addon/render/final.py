@@ -1,28 +1,38 @@
 """Neural volumes in every frame Blender renders: F12, Ctrl+F12, `blender -b scene.blend -f N`,
-`-a`, frame ranges, a farm node with nothing but the .blend and the asset.
+`-a`, frame ranges, a farm node with nothing but the .blend.
 
 Each neural object renders one of two ways (`obj.neuvol.final_render`, addon/render/selection.py):
-- "neural": at `render_pre` of every frame the object is rendered from the scene camera at that
-  frame (the scene is evaluated at the frame first, so camera and object motion, sequence time
-  with Frame Offset, camera switches by markers all hold), at the render's resolution,
-  percentage, pixel aspect and border, on the Render Device; `compositing.py` puts it into the
-  render by depth. The compositor runs after the engine, so each frame's images are in place
-  before it reads them.
-- "native": at `render_pre` (and on frame changes in the viewport) the asset's frame is decoded
-  into a VDB that the object's native Volume object shows (`native_volume.py`), so Cycles and
-  EEVEE light it like any smoke cache.
+- "neural": ray-marched from the scene camera at the render's resolution, percentage, pixel aspect
+  and border, on the Render Device, and laid into the render by `compositing.py`;
+- "native": at `render_pre` the asset's frame is decoded into a VDB that the object's native Volume
+  object shows (`native_volume.py`), so Cycles and EEVEE light it like any smoke cache.
 
-Which objects: those the view layer renders, as Blender decides for its own objects
-(addon/render/selection.py).
+When, and with which evaluation. Blender renders a frame as: render_pre, then per view layer the
+render's own depsgraph is evaluated at the frame (in render mode) and `frame_change_post` is called
+with it, the engine renders that layer; then the compositor runs and render_post follows. At each
+view layer's `frame_change_post` this module takes the neural placements that depsgraph shows
+(instances included: addon/render/selection.py), marches them with the evaluated camera and
+object matrices, merges them into the layer's two Images, and the compositor reads them after the
+last layer. So nothing is evaluated twice (no `frame_set`: the artist's own frame handlers fire as
+often as without the extension), and camera and object motion, Frame Offset and marker camera
+switches are Blender's own evaluation of the frame.
 
 Threads: `blender -b` and scripts' `bpy.ops.render.render()` call the handlers on the main
-thread. An interactive render calls them on its render thread, where the scene must not be
-evaluated: the per-frame set-up (evaluation, images, nodes) is then handed to the main thread
-through a timer, while the marching itself stays on the render thread (CPU) so Blender stays
-responsive.
+thread. An interactive render calls them on its render thread, where no Blender data may be
+written: what must read or write data (asset look-up, Images, nodes, native volumes) is handed to
+the main thread through a timer while the render thread waits; the marching itself stays on the
+render thread (CPU) so Blender stays responsive.
+
+Failures are per placement: one object that cannot render does not drop the others. Each is
+reported (once per text in the UI); in a background render each is one stderr line naming the
+object and the file, and the process then stops with exit status 1 before the frame is written,
+so a farm never stores a frame without its volume — unless the preference *Background Renders: Go
+On Without Failed Volumes* is set.
 """
 from __future__ import annotations
 
+import os
+import sys
 import threading
 
 import bpy
@@ -30,18 +40,17 @@ import numpy as np
 
 from ...core.errors import NeuvolError
 from ...core.render.camera import Camera
+from ..package import preferences
 from ..reporting import notice_once
+from ..scene.placement import box_to_world
 from ..scene.scene_time import object_time
-from ..scene.storage import load_object_asset
+from ..scene.storage import asset_file, load_object_asset
 from . import compositing, native_volume
 from .images import store_image
-from .inputs import object_box, render_settings, scene_camera, transfer_function
+from .inputs import composite_settings, scene_camera, transfer_function
 from .renderer_cache import asset_renderer, clear_purpose
-from .selection import NEURAL, final_objects, neural_objects
-# The depth a neural render is composited at: where its opacity first reaches 0.1 %, i.e. where the
-# volume starts. At the renderer's 0.1 thin smoke would count as far away and vanish behind any
-# wall; this way a surface inside a volume is seen through all of it instead of poking out.
-COMPOSITE_DEPTH_THRESHOLD = 1e-3
+from .selection import NEURAL, Placement, placements, wanted
+
 MAIN_THREAD_WAIT_S = 60.0
 
 _saved: dict[str, compositing.Saved] = {}
@@ -76,18 +85,17 @@ def window_camera(camera, width: int, height: int, rect: tuple[int, int, int, in
 
 
 class Shot:
-    """One neural object at one frame: what its render needs, captured on the main thread."""
+    """One placement at one frame: what its render needs, captured on the main thread."""
 
-    def __init__(self, scene, obj, depsgraph, camera):
-        evaluated = obj.evaluated_get(depsgraph)
-        self.name = obj.name
+    def __init__(self, scene, placement: Placement, camera):
+        obj = placement.obj
+        self.label = placement.label
         self.asset = load_object_asset(obj)
         self.tf = transfer_function(obj)
-        self.settings = render_settings(obj, depth_threshold=COMPOSITE_DEPTH_THRESHOLD)
-        self.box, self.time = object_box(evaluated), object_time(obj, scene)
+        self.settings = composite_settings(obj)
+        self.box, self.time = box_to_world(placement.matrix_world), object_time(obj, scene)
         self.camera = camera
         self.renderer = asset_renderer(self.asset, "final")  # here: a GPU backend is set up on the main thread
-        self.result = None
 
 
 def _frame_camera(scene, depsgraph):
@@ -112,16 +120,31 @@ def _write(layer: compositing.Layer, rgba: np.ndarray, depth: np.ndarray) -> Non
         image.update()
 
 
-def _frame_pixels(shot: Shot | None, window, clip_end: float) -> tuple[np.ndarray, np.ndarray]:
+def merge(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Several premultiplied renders (rgba, depth; +inf where a ray never reached the depth
+    threshold) as one: per pixel front to back by depth, each laid under the nearer ones."""
+    rgba = np.stack([p[0] for p in parts]).astype(np.float32)
+    depth = np.stack([p[1] for p in parts]).astype(np.float32)
+    if len(parts) > 1:
+        order = np.argsort(depth, axis=0, kind="stable")
+        rgba = np.take_along_axis(rgba, order[..., None], axis=0)
+    out = np.zeros_like(rgba[0])
+    for layer in rgba:
+        out += (1.0 - out[..., 3:]) * layer
+    return out, depth.min(axis=0)
+
+
+def _frame_pixels(parts, window, clip_end: float) -> tuple[np.ndarray, np.ndarray]:
     """(rgba, depth) the size of the render result (the full frame with the border's part filled
-    in, or the border alone when cropped); nothing where `shot` is None (not rendered here)."""
+    in, or the border alone when cropped) from the merged renders of the border's part."""
     w, h, (x0, y0, x1, y1), crop = window
     size = (y1 - y0, x1 - x0) if crop else (h, w)
     rgba, depth = np.zeros((*size, 4), np.float32), np.full(size, _far(clip_end), np.float32)
-    if shot is not None:
-        part = np.where(np.isfinite(shot.result.depth), shot.result.depth, _far(clip_end))
+    if parts:
+        part_rgba, part_depth = merge(parts)
+        part_depth = np.where(np.isfinite(part_depth), part_depth, _far(clip_end))
         rows, cols = (slice(None), slice(None)) if crop else (slice(h - y1, h - y0), slice(x0, x1))
-        rgba[rows, cols], depth[rows, cols] = shot.result.rgba, part
+        rgba[rows, cols], depth[rows, cols] = part_rgba, part_depth
     return rgba, depth
 
 
@@ -148,61 +171,66 @@ def _on_main_thread(fn):
     return out["value"]
 
 
-def _evaluate(scene):
-    """The scene evaluated at the frame being rendered (a render evaluates its own copy and
-    leaves the scene's at the frame the artist was on)."""
-    scene.frame_set(scene.frame_current, subframe=scene.frame_subframe)
-    if bpy.context.scene == scene:
-        return bpy.context.evaluated_depsgraph_get()
-    return compositing.view_layer_of(scene).depsgraph
+def _where(obj) -> str:
+    path = asset_file(obj)
+    return str(path) if path is not None else "embedded asset"
 
 
 def prepare(scene) -> int:
-    """At the start of a render: the compositor nodes and Images of every neural object that may
-    show in it (the view layer's rule is applied per frame: visibility can be animated). They
-    must be in place before the render starts: a compositor or Z pass set up at a frame's
-    render_pre is taken up one frame late. How many objects."""
-    objects = final_objects(scene, NEURAL)
-    if not objects:
+    """At the start of a render: an Image pair per rendered view layer and the compositor nodes
+    reading them, when any neural object may render (which ones is decided per frame and layer:
+    visibility can be animated, instances come and go). They must be in place before the render
+    starts: a compositor or Z pass set up during a frame is taken up one frame late. How many
+    view layers."""
+    if not any(wanted(o, NEURAL) for o in bpy.data.objects):
         return 0
     w, h, (x0, y0, x1, y1), crop = render_window(scene)
-    width, height = (x1 - x0, y1 - y0) if crop else (w, h)
-    blank = np.zeros((height, width, 4), np.float32)
-    layers = [compositing.Layer(o.name, store_image(blank, compositing.PREFIX + o.name, pack=False),
-                                store_image(blank, compositing.PREFIX + o.name + " depth", pack=False, data=True))
-              for o in objects]
-    _layers[scene.name] = {layer.name: layer for layer in layers}
+    blank = np.zeros(((y1 - y0, x1 - x0) if crop else (h, w)) + (4,), np.float32)
+    layers = {}
+    for vl in scene.view_layers:
+        if vl.use:
+            name = compositing.PREFIX + vl.name
+            layers[vl.name] = compositing.Layer(vl.name, store_image(blank, name, pack=False),
+                                                store_image(blank, name + " depth", pack=False, data=True))
+    _layers[scene.name] = layers
     _saved[scene.name] = compositing.set_up(scene, layers)
     return len(layers)
 
 
-def render_neural(scene) -> int:
-    """This frame's renders of the scene's neural objects into their Images; how many rendered."""
-    layers = _layers.get(scene.name)
-    if not layers:
-        return 0
+def render_layer(scene, depsgraph) -> tuple[int, list[str]]:
+    """This frame's neural render of the view layer `depsgraph` renders, into its Images: how
+    many placements rendered, and one message per placement that could not."""
+    layer = _layers.get(scene.name, {}).get(depsgraph.view_layer.name)
+    if layer is None:
+        return 0, []
+    failures: list[str] = []
 
     def capture():
-        view_layer = compositing.view_layer_of(scene)
-        objects = [o for o in neural_objects(scene, view_layer, NEURAL) if o.name in layers]
-        if not objects or scene.camera is None:
+        found = placements(depsgraph, lambda o: wanted(o, NEURAL))
+        if not found or scene.camera is None:
             return [], render_window(scene), scene.camera.data.clip_end if scene.camera else 1000.0
-        depsgraph = _evaluate(scene)
         _camera, window, part = _frame_camera(scene, depsgraph)
-        return [Shot(scene, o, depsgraph, part) for o in objects], window, scene.camera.data.clip_end
+        shots = []
+        for placement in found:
+            try:
+                shots.append(Shot(scene, placement, part))
+            except Exception as e:  # noqa: BLE001 - this placement fails alone, and is reported
+                failures.append(f"neural volume {placement.label!r} ({_where(placement.obj)}) not rendered: "
+                                f"{e if isinstance(e, NeuvolError) else f'{type(e).__name__}: {e}'}")
+        return shots, window, scene.camera.data.clip_end
 
     shots, window, clip_end = _on_main_thread(capture)
+    parts = []
     for shot in shots:
         march = lambda s=shot: s.renderer.render(s.camera, s.tf, s.settings, s.box, s.time)  # noqa: E731
-        shot.result = _on_main_thread(march) if shot.renderer.main_thread else march()
-
-    def publish():
-        by_name = {s.name: s for s in shots}
-        for name, layer in layers.items():
-            _write(layer, *_frame_pixels(by_name.get(name), window, clip_end))
-
-    _on_main_thread(publish)
-    return len(shots)
+        try:
+            result = _on_main_thread(march) if shot.renderer.main_thread else march()
+        except Exception as e:  # noqa: BLE001 - as above
+            failures.append(f"neural volume {shot.label!r} not rendered: {type(e).__name__}: {e}")
+            continue
+        parts.append((result.rgba, result.depth))
+    _on_main_thread(lambda: _write(layer, *_frame_pixels(parts, window, clip_end)))
+    return len(parts), failures
 
 
 def finish(scene) -> None:
@@ -216,26 +244,63 @@ def finish(scene) -> None:
     clear_purpose("final")
 
 
-def _report(e: Exception) -> None:
-    notice_once(f"neural volumes left out of the render: {e}" if isinstance(e, NeuvolError)
-                else f"neural volumes left out of the render: {type(e).__name__}: {e}")
+def keeps_going() -> bool:
+    """Whether a background render goes on without the volumes that failed (the preference)."""
+    prefs = preferences()
+    return bool(prefs is not None and prefs.keep_rendering_on_errors)
+
+
+def fail(messages: list[str]) -> None:
+    """Report failed volumes: once per text in the UI and console; in a background render one
+    stderr line each, and then the process stops with status 1 before the frame is written
+    (unless the artist opted out), so a farm neither stores nor reports as done a frame without them."""
+    for message in messages:
+        notice_once(message)
+    if not messages or not bpy.app.background:
+        return
+    for message in messages:
+        print(f"neuvol: error: {message}", file=sys.stderr)
+    if keeps_going():
+        return
+    print("neuvol: error: render stopped (exit status 1); set the extension's preference 'Background Renders: "
+          "Go On Without Failed Volumes' to render without them", file=sys.stderr)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(1)
+
+
+def _reason(e: Exception) -> str:
+    return str(e) if isinstance(e, NeuvolError) else f"{type(e).__name__}: {e}"
 
 
 @bpy.app.handlers.persistent
 def on_render_init(scene, *_args) -> None:
     try:
         _on_main_thread(lambda: prepare(scene))
-    except Exception as e:  # noqa: BLE001 - a handler must not stop the render; say why once per text
-        _report(e)
+    except Exception as e:  # noqa: BLE001 - a handler must not raise; the failure is reported
+        fail([f"neural volumes not set up for the render: {_reason(e)}"])
 
 
 @bpy.app.handlers.persistent
 def on_render_pre(scene, *_args) -> None:
     try:
         _on_main_thread(lambda: native_volume.show_frames(scene, render=True))
-        render_neural(scene)
-    except Exception as e:  # noqa: BLE001 - a handler must not stop the render; say why once per text
-        _report(e)
+    except native_volume.FramesFailed as e:
+        fail(e.messages)
+    except Exception as e:  # noqa: BLE001 - as above
+        fail([f"native volumes not shown: {_reason(e)}"])
+
+
+@bpy.app.handlers.persistent
+def on_layer_evaluated(scene, depsgraph=None) -> None:
+    """frame_change_post: with a render's depsgraph, that view layer's neural render."""
+    if depsgraph is None or depsgraph.mode != "RENDER" or scene.name not in _layers:
+        return
+    try:
+        _count, failures = render_layer(scene, depsgraph)
+    except Exception as e:  # noqa: BLE001 - as above
+        failures = [f"neural volumes not rendered in view layer {depsgraph.view_layer.name!r}: {_reason(e)}"]
+    fail(failures)
 
 
 @bpy.app.handlers.persistent
@@ -243,5 +308,6 @@ def on_render_end(scene, *_args) -> None:
     _on_main_thread(lambda: finish(scene))
 
 
-HANDLERS = (("render_init", on_render_init), ("render_pre", on_render_pre), ("render_complete", on_render_end),
+HANDLERS = (("render_init", on_render_init), ("render_pre", on_render_pre),
+            ("frame_change_post", on_layer_evaluated), ("render_complete", on_render_end),
             ("render_cancel", on_render_end))

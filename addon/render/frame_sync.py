@@ -3,6 +3,8 @@ change the viewport previews of sequence objects restart at the new time and obj
 native volumes show the new frame; an edited Frame Offset re-times a decoded native sequence."""
 from __future__ import annotations
 
+import threading
+
 import bpy
 
 from ..reporting import notice_once
@@ -54,9 +56,13 @@ def on_depsgraph_update(scene, *_args) -> None:
 
 
 @bpy.app.handlers.persistent
-def on_frame_change(scene, *_args) -> None:
-    """frame_change_post: previews of sequence objects restart at the new time, and objects
-    rendered as native volumes show the new frame."""
+def on_frame_change(scene, depsgraph=None) -> None:
+    """frame_change_post of the artist's frame changes: previews of sequence objects restart at
+    the new time, and objects rendered as native volumes show the new frame. Not for a render's
+    own evaluation (a render-mode depsgraph, on the render thread in an interactive render, where
+    nothing may write Blender data): the render shows its frames itself (addon/render/final.py)."""
+    if (depsgraph is not None and depsgraph.mode == "RENDER") or threading.current_thread() is not threading.main_thread():
+        return
     if _has_sequence(scene):
         viewport.invalidate()
     try:

@@ -9,6 +9,12 @@ from ...core.render.cpu_renderer import RenderSettings
 from ...core.render.transfer import TransferFunction
 from ..scene.placement import box_to_world
 
+COMPOSITE_DEPTH_THRESHOLD = 1e-3
+"""The depth a neural render is laid into the scene at, in F12 and in the viewport alike: where its
+opacity first reaches 0.1 %, i.e. where the volume starts. At the renderer's 0.1 thin smoke would
+count as far away and vanish behind any wall; this way a surface inside a volume is seen through
+all of it instead of poking out."""
+
 
 def tf_points(texture, resolution: int = 256) -> np.ndarray:
     """(R, 5) control points [x, r, g, b, a] sampling the texture's color ramp at texel centres.
@@ -40,11 +46,16 @@ def render_settings(obj, **overrides):
     return RenderSettings(mode=s.mode, step=s.step_size, iso_value=s.iso_value, shading=s.shading, **overrides)
 
 
+def composite_settings(obj, **overrides):
+    """render_settings for a render laid into the scene by depth (F12 and the viewport)."""
+    return render_settings(obj, depth_threshold=COMPOSITE_DEPTH_THRESHOLD, **overrides)
+
+
 def scene_camera(scene, depsgraph):
-    """core Camera for the scene camera at the scene's output resolution."""
-    cam = scene.camera
-    if cam is None:
+    """core Camera for the scene camera, as `depsgraph` evaluated it, at the scene's output resolution."""
+    if scene.camera is None:
         raise NeuvolError(f"scene {scene.name!r} has no camera")
+    cam = scene.camera.evaluated_get(depsgraph)
     r = scene.render
     width = max(1, int(r.resolution_x * r.resolution_percentage / 100))
     height = max(1, int(r.resolution_y * r.resolution_percentage / 100))

@@ -238,6 +238,21 @@ def show_frames(scene, render: bool) -> int:
     if not ok:
         raise NeuvolError(f"{why}: Final Render Native Volume writes .vdb files")
     ensure_world(scene)
-    for obj in objects:
-        show_frame(scene, obj)
+    failures = []
+    for obj in objects:  # each on its own: one broken asset does not keep the others' frames
+        try:
+            show_frame(scene, obj)
+        except Exception as e:  # noqa: BLE001 - collected and raised below
+            reason = str(e) if isinstance(e, NeuvolError) else f"{type(e).__name__}: {e}"
+            failures.append(f"native volume of {obj.name!r} not shown: {reason}")
+    if failures:
+        raise FramesFailed(failures)
     return len(objects)
+
+
+class FramesFailed(NeuvolError):
+    """Some objects' frames could not be shown: one message per object."""
+
+    def __init__(self, messages: list[str]):
+        super().__init__("; ".join(messages))
+        self.messages = messages

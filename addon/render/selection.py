@@ -1,17 +1,27 @@
-"""Which neural objects a render shows, and how.
+"""Which neural objects a render shows, where, and how.
 
 Each neural object renders one of two ways (`obj.neuvol.final_render`, FINAL_RENDERS): ray-marched
 and composited into the frame (addon/render/final.py), or decoded into a native Volume the engine
-lights (addon/render/native_volume.py). Which objects a view layer renders is decided as Blender
-decides for its own objects: the object's camera icon (`hide_render`) and every collection above
-it in the view layer (not excluded, camera icon on, not Holdout or Indirect Only, which neural
-renders cannot honour), and not the object's own Holdout.
+lights (addon/render/native_volume.py).
+
+Which objects, and where: those a depsgraph shows, as Blender decides for its own objects
+(`placements`). Each object placed directly in the scene and every instance of it — collection
+instances, linked or appended collections, Geometry Nodes Object/Collection Info, particle
+instancing — is a `Placement` with its own world matrix. A render's own depsgraph (evaluated by
+Blender per view layer, in render mode) applies Blender's render visibility; on top of it a
+directly placed object follows `renders_in`: the object's camera icon (`hide_render`) and every
+collection above it in the view layer (not excluded, camera icon on, not Holdout or Indirect
+Only, which neural renders cannot honour), and not the object's own Holdout.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
+import numpy as np
+
 from ...core.util.choices import Choice, values
 from ..scene.objects import is_neural
-from ..scene.storage import has_asset
+from ..scene.storage import expects_asset
 
 FINAL_RENDERS = (
     Choice("neural", "Neural", "Ray-march the asset at every rendered frame and composite it into the render "
@@ -20,6 +30,25 @@ FINAL_RENDERS = (
                                       "shows, so the render engine lights it (shadows, scattering)"),
 )
 NEURAL, NATIVE = values(FINAL_RENDERS)
+
+
+@dataclass(frozen=True)
+class Placement:
+    """One neural object where a depsgraph shows it: placed directly, or one instance of it."""
+
+    obj: object               # the original object: its settings, asset and look
+    matrix_world: np.ndarray  # (4, 4) its placement (the instance's matrix for an instance)
+    key: str                  # unique among one depsgraph's placements (names the object and its instancer)
+
+    @property
+    def label(self) -> str:
+        """How messages name it: the object, and for an instance what instances it."""
+        return self.obj.name if "/" not in self.key else f"{self.obj.name} (instanced by {self.key.split('/')[0]})"
+
+
+def direct(obj) -> Placement:
+    """The object where it is placed itself (its own world matrix)."""
+    return Placement(obj, np.array(obj.matrix_world, dtype=np.float64), obj.name)
 
 
 def renders_in(obj, view_layer) -> bool:
@@ -39,9 +68,38 @@ def renders_in(obj, view_layer) -> bool:
     return False
 
 
+def wanted(obj, how: str) -> bool:
+    """A neural object given an asset whose Final Render is `how` (a missing asset file is then
+    an error where it renders, not a reason to leave the object out)."""
+    return is_neural(obj) and obj.neuvol.final_render == how and expects_asset(obj)
+
+
+def placements(depsgraph, keep) -> list[Placement]:
+    """Every placement of an object for which `keep(obj)` holds that `depsgraph` shows (see the
+    module docstring); in a render-mode depsgraph, directly placed objects also pass `renders_in`
+    for its view layer."""
+    render = depsgraph.mode == "RENDER"
+    view_layer = depsgraph.view_layer
+    out = []
+    for inst in depsgraph.object_instances:  # the iterator reuses its item: read everything now
+        original = (inst.instance_object if inst.is_instance else inst.object).original
+        if not keep(original):
+            continue
+        if inst.is_instance:
+            if render and original.hide_render:
+                continue
+            key = f"{inst.parent.original.name}/{original.name}/{tuple(inst.persistent_id)}"
+        else:
+            if render and not renders_in(original, view_layer):
+                continue
+            key = original.name
+        out.append(Placement(original, np.array(inst.matrix_world, dtype=np.float64), key))
+    return out
+
+
 def final_objects(scene, how: str) -> list:
-    """The scene's neural objects with an asset whose Final Render is `how`."""
-    return [o for o in scene.objects if is_neural(o) and o.neuvol.final_render == how and has_asset(o)]
+    """The scene's neural objects given an asset whose Final Render is `how` (`wanted`)."""
+    return [o for o in scene.objects if wanted(o, how)]
 
 
 def neural_objects(scene, view_layer, how: str) -> list:

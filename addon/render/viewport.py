@@ -35,10 +35,12 @@ from ...core.train.snapshots import snapshot_path
 from ..jobs import job_of
 from ..reporting import notice_once
 from ..scene.objects import is_neural
+from ..scene.placement import box_to_world
 from ..scene.scene_time import OFFSET_KEY, object_time
 from ..scene.storage import asset_file, asset_version, has_asset, load_object_asset
-from .inputs import object_box, render_settings, transfer_function, view_camera
+from .inputs import composite_settings, transfer_function, view_camera
 from .renderer_cache import asset_renderer
+from .selection import Placement, placements
 
 SCALES = (8, 4, 2, 1)
 MOVING_SCALE = 2  # the GPU preview's scale while the view changes
@@ -149,7 +151,7 @@ class Preview:
             return self.marched_scale != 1
         return self.busy() or self.texture_of != self.serial or self.level < len(SCALES)
 
-    def march(self, key: tuple, renderer, region, region_3d, obj, now: float) -> bool:
+    def march(self, key: tuple, renderer, region, region_3d, placement: Placement, now: float) -> bool:
         """GPU path: march the view (into textures) when the key changed or it has settled; False
         when the renderer cannot march (not the GPU module, or it just fell back)."""
         if key != self.key:
@@ -158,8 +160,9 @@ class Preview:
         scale = 1 if now - self.changed_at >= SETTLE_S else MOVING_SCALE
         if self.marched is not None and self.marched_scale == scale:
             return True
-        marched = renderer.march(view_camera(region, region_3d, scale), transfer_function(obj), render_settings(obj),
-                                 object_box(obj), object_time(obj, asset=renderer.asset))
+        obj = placement.obj
+        marched = renderer.march(view_camera(region, region_3d, scale), transfer_function(obj), composite_settings(obj),
+                                 box_to_world(placement.matrix_world), object_time(obj, asset=renderer.asset))
         if marched is None:
             self.marched, self.marched_scale = None, 0
             return False
@@ -176,21 +179,23 @@ def _ramp_key(obj) -> tuple:
             tuple((e.position, tuple(e.color)) for e in ramp.elements))
 
 
-def view_key(region, region_3d, obj) -> tuple:
+def view_key(region, region_3d, placement: Placement) -> tuple:
     """Everything the preview image depends on: when any of it changes, the preview restarts."""
+    obj = placement.obj
     s = obj.neuvol
     return (region.width, region.height, tuple(map(tuple, region_3d.view_matrix)),
-            tuple(map(tuple, region_3d.window_matrix)), tuple(map(tuple, obj.matrix_world)), _generation[0],
+            tuple(map(tuple, region_3d.window_matrix)), placement.matrix_world.tobytes(), _generation[0],
             float(obj.get(OFFSET_KEY, 0.0)), _ramp_key(obj), preview_version(obj),
             (s.mode, s.density_scale, s.step_size, s.iso_value, s.shading))
 
 
-def make_render_job(obj, region, region_3d):
+def make_render_job(placement: Placement, region, region_3d):
     """Everything bpy-side is read now; the returned job(scale) -> job(keep_going) runs anywhere."""
+    obj = placement.obj
     asset = preview_asset(obj)
     tf = transfer_function(obj)
-    box = object_box(obj)
-    settings = render_settings(obj, threads=1)
+    box = box_to_world(placement.matrix_world)
+    settings = composite_settings(obj, threads=1)
     cameras = {s: view_camera(region, region_3d, s) for s in SCALES}
     renderer = asset_renderer(asset, "preview")
     time = object_time(obj, asset=asset)
@@ -276,20 +281,20 @@ def draw_callback() -> None:
     region, region_3d = context.region, context.region_data
     if region is None or region_3d is None or _shader_failed:
         return
-    for obj in context.visible_objects:
-        if not is_neural(obj) or not obj.neuvol.show_overlay or not has_preview(obj):
-            continue
+    shown = placements(context.view_layer.depsgraph, lambda o: is_neural(o) and o.neuvol.show_overlay and has_preview(o))
+    for placement in shown:  # each object and each instance of it (collection, Geometry Nodes, particles)
+        obj = placement.obj
         if _stopped.get(obj.session_uid) == preview_version(obj):
             continue
-        preview = _previews.setdefault((region.as_pointer(), obj.session_uid), Preview())
+        preview = _previews.setdefault((region.as_pointer(), obj.session_uid, placement.key), Preview())
         now = preview.drawn_at = time.monotonic()
         try:
-            key = view_key(region, region_3d, obj)
+            key = view_key(region, region_3d, placement)
             renderer = asset_renderer(preview_asset(obj), "preview")
-            on_gpu = renderer.main_thread and preview.march(key, renderer, region, region_3d, obj, now)
+            on_gpu = renderer.main_thread and preview.march(key, renderer, region, region_3d, placement, now)
             if not on_gpu:
                 preview.marched = None
-                preview.request(key, lambda scale: make_render_job(obj, region, region_3d)(scale))
+                preview.request(key, lambda scale, p=placement: make_render_job(p, region, region_3d)(scale))
         except Exception as err:  # noqa: BLE001 - a broken asset must not break viewport drawing
             _stopped[obj.session_uid] = preview_version(obj)
             notice_once(f"viewport preview of {obj.name} stopped: {err}")

@@ -95,3 +95,31 @@ def not_editable(obj) -> str | None:
     if obj.override_library is not None:
         return f"{obj.name} is a library override: make it local to change it"
     return None
+
+
+STASHED_PATH = "neuvol_stashed_filepath"
+"""ID property on an excluded original's Volume data: its file path while the original does not render."""
+
+
+def show_original(obj, show: bool) -> None:
+    """Exactly one of the neural object and its original renders: the original (shown in the
+    viewport and in renders) to compare with, or the neural object.
+
+    While the original does not render its Volume data lets go of its file (kept in STASHED_PATH),
+    so what packs a .blend for a farm (Blender Asset Tracer, Flamenco) does not ship the
+    uncompressed cache that the asset replaced; showing the original puts the path back."""
+    original = obj.neuvol.original
+    if original is None:
+        return
+    original.hide_render = not show
+    original.hide_viewport = not show
+    obj.hide_render = show
+    data = original.data if original.type == "VOLUME" else None
+    if data is None or data.library is not None:
+        return
+    if show and STASHED_PATH in data:
+        data.filepath = data[STASHED_PATH]
+        del data[STASHED_PATH]
+    elif not show and data.filepath:
+        data[STASHED_PATH] = data.filepath
+        data.filepath = ""

@@ -40,6 +40,9 @@ from ..package import cache_dir, renew_unsaved_key
 from .objects import is_neural
 
 EMBED_KEY = "neuvol_asset"
+EMBED_MAX_KB = 4096
+"""Assets up to this size (KiB) are embedded when first trained (the preference's default): a
+typical asset is ~100 KB, and an embedded one makes the .blend enough for a farm."""
 PATHS_KEY = "neuvol_paths"
 PATH_PROPS = ("asset_path", "source_path")
 
@@ -155,6 +158,12 @@ def sync_embedding(obj) -> None:
         set_embedded(obj, path.read_bytes())
     elif not obj.neuvol.embed:
         set_embedded(obj, None)
+
+
+def expects_asset(obj) -> bool:
+    """Whether the object was given an asset (a path or an embedded copy): one that then cannot
+    be loaded is an error to report, not an object to skip."""
+    return bool(obj.neuvol.asset_path) or embedded_bytes(obj) is not None
 
 
 def has_asset(obj) -> bool:

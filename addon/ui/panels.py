@@ -94,6 +94,8 @@ class NEUVOL_PT_compress(_NeuralSubPanel, bpy.types.Panel):
         data = embedded_bytes(obj)
         if data is not None:
             row.label(text=f"{len(data) / 1024:.1f} KiB embedded")
+        if s.original is not None and s.asset_bytes:
+            col.prop(s, "compare_original")
 
 
 def _size(nbytes: float) -> str:

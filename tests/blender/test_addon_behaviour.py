@@ -416,12 +416,12 @@ def test_the_viewport_shows_the_training_snapshot_until_the_asset_is_saved(blank
     assert viewport.has_preview(obj) and not addon_module("scene.storage").has_asset(obj)
     assert viewport.preview_version(obj)[:2] == ("snapshot", str(snapshot))
     assert viewport.preview_asset(obj).dims == (64, 33, 32)
-    during = viewport.view_key(*overlay_view(), obj)
+    during = viewport.view_key(*overlay_view(), addon_module("render.selection").direct(obj))
     jobs.cancel(job)
     finish(job)
     assert not snapshot.exists()
     assert viewport.preview_version(obj)[:2] == ("file", str(out))
-    assert viewport.view_key(*overlay_view(), obj) != during  # the preview restarts with the asset
+    assert viewport.view_key(*overlay_view(), addon_module("render.selection").direct(obj)) != during  # the preview restarts with the asset
 
 
 def overlay_view():

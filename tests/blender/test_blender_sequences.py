@@ -259,11 +259,11 @@ def test_compress_then_decode_to_a_native_sequence_in_step(blank, smoke_dir, tmp
         blank.scene.frame_set(f)
         assert native_frame(decoded) == frames.object_time(obj)
     # editing the offset re-times the decoded sequence and restarts the preview
-    key_before = addon_module("render.viewport").view_key(types.SimpleNamespace(width=4, height=4), _Region3D(), obj)
+    key_before = addon_module("render.viewport").view_key(types.SimpleNamespace(width=4, height=4), _Region3D(), addon_module("render.selection").direct(obj))
     obj[frames.OFFSET_KEY] = -1.0
     obj.update_tag()  # what editing the field in the panel does
     blank.view_layer.update()
-    assert addon_module("render.viewport").view_key(types.SimpleNamespace(width=4, height=4), _Region3D(), obj) != key_before
+    assert addon_module("render.viewport").view_key(types.SimpleNamespace(width=4, height=4), _Region3D(), addon_module("render.selection").direct(obj)) != key_before
     for f in range(-2, 7):
         blank.scene.frame_set(f)
         assert native_frame(decoded) == frames.object_time(obj)

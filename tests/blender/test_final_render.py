@@ -115,6 +115,8 @@ def test_an_animation_shows_every_frame_of_the_sequence(blank, plume, tmp_path):
                          (c.x + 50 * r, c.y + 3 * r, c.z + 50 * r), (c.x - 50 * r, c.y + 3 * r, c.z + 50 * r)], back)
     scene.frame_start, scene.frame_end, scene.frame_step = 19, 29, 5
     scene.render.filepath = str(tmp_path / "anim_####")
+    compositing = addon_module("render.compositing")
+    before = compositing.snapshot(scene)
     assert bpy.ops.render.render(animation=True) == {"FINISHED"}
     frames = {f: rendered(tmp_path / f"anim_{f:04d}.exr") for f in (19, 24, 29)}
     for f, got in frames.items():
@@ -124,10 +126,8 @@ def test_an_animation_shows_every_frame_of_the_sequence(blank, plume, tmp_path):
         empty = neural[..., 3] == 0
         np.testing.assert_allclose(got[empty], np.broadcast_to([*back, 1.0], got[empty].shape), atol=2e-3)
     assert np.abs(frames[19] - frames[24]).max() > 0.05 and np.abs(frames[24] - frames[29]).max() > 0.05
-    # Afterwards the scene is as it was: no compositor of ours, no Z pass, no images left.
-    compositing = addon_module("render.compositing")
-    tree, _ = compositing.compositor_tree(scene, create=False)
-    assert tree is None or not any(n.name.startswith(compositing.PREFIX) for n in tree.nodes)
+    # Afterwards the scene is as it was: the compositor (off here) and Z pass as before, no images left.
+    assert compositing.snapshot(scene) == before and not compositing.is_on(scene)
     assert not scene.view_layers[0].use_pass_z
     assert not any(i.name.startswith(compositing.PREFIX) for i in bpy.data.images)
     assert not any(key[0] == "final" for key in addon_module("render.renderer_cache")._renderers)  # memory freed

@@ -162,15 +162,15 @@ def test_previews_follow_everything_they_show_and_forget_hidden_views(blank, fue
     assert bpy.ops.neuvol.import_volume(filepath=str(fuel_asset)) == {"FINISHED"}
     obj = blank.active_object
     region, rv3d = fake_view(True)
-    key = overlay.view_key(region, rv3d, obj)
+    key = overlay.view_key(region, rv3d, addon_module("render.selection").direct(obj))
     obj.neuvol.transfer_function.color_ramp.elements[1].color = (1.0, 0.0, 0.0, 1.0)  # the ramp, not a property
-    assert overlay.view_key(region, rv3d, obj) != key
-    key = overlay.view_key(region, rv3d, obj)
+    assert overlay.view_key(region, rv3d, addon_module("render.selection").direct(obj)) != key
+    key = overlay.view_key(region, rv3d, addon_module("render.selection").direct(obj))
     import os
 
     stat = os.stat(fuel_asset)
     os.utime(fuel_asset, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))  # retrained: the file changed
-    assert overlay.view_key(region, rv3d, obj) != key
+    assert overlay.view_key(region, rv3d, addon_module("render.selection").direct(obj)) != key
 
     stale = overlay.Preview(drawn_at=0.0)
     fresh = overlay.Preview(drawn_at=100.0)
