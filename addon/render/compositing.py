@@ -225,11 +225,11 @@ def tear_down(scene, saved: Saved | None) -> None:
         bpy.data.node_groups.remove(saved.own_group)
     tree = saved.tree
     if tree is not None and saved.own_group is None:
-        for node in list(tree.nodes):
-            if node.name not in before["nodes"]:
-                tree.nodes.remove(node)  # e.g. the Composite node an empty 4.x tree was given
         for name in saved.muted:
             tree.nodes[name].mute = False
+        for node in list(tree.nodes):
+            if node.name not in before["nodes"]:
+                tree.nodes.remove(node)  # e.g. the nodes Use Nodes gives a 4.x scene without a tree
         want = set(map(tuple, before["links"]))
         for link in list(tree.links):
             if _link_key(link) not in want:

@@ -143,11 +143,14 @@ def embedded_bytes(obj) -> bytes | None:
 
 
 def set_embedded(obj, data: bytes | None) -> None:
-    """Embed these bytes (or remove the embedded copy when None)."""
-    if data is None:
-        if EMBED_KEY in obj:
-            del obj[EMBED_KEY]
-    else:
+    """Embed these bytes (or remove the embedded copy when None).
+
+    The old copy is removed first: assigning bytes to an existing bytes ID property copies them
+    only up to the first NUL byte (seen in bpy 5.0.1: b"NVOL\\x00..." came back as b"NVOL"),
+    while a new property keeps its length."""
+    if EMBED_KEY in obj:
+        del obj[EMBED_KEY]
+    if data is not None:
         obj[EMBED_KEY] = bytes(data)
 
 

@@ -6,20 +6,17 @@ it was, and the just-in-time native volume against Beer-Lambert.
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from support.blender import MODULE, REPO, bpy, core_module, data_file, emitter, require_openvdb
+from support.blender import MODULE, bpy, core_module, data_file, emitter, require_openvdb
 from support.requirements import require_module
+from support.scenes import H, W, cycles, farm_render, fuel_in_front_of_a_camera, rendered
 
 pytestmark = pytest.mark.blender
-
-W, H = 40, 30
 
 
 def addon_module(name):
@@ -40,17 +37,6 @@ def plume(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("plume") / "plume.nvol"
     save_asset(asset, path)
     return path
-
-
-def cycles(scene, transparent=True):
-    scene.render.engine = "CYCLES"
-    scene.cycles.device = "CPU"
-    scene.cycles.samples = 1
-    scene.cycles.use_denoising = False
-    scene.render.film_transparent = transparent
-    scene.render.image_settings.file_format = "OPEN_EXR"
-    scene.render.resolution_x, scene.render.resolution_y = W, H
-    scene.render.resolution_percentage = 100
 
 
 def set_up_shot(context, asset_path, density=4.0):
@@ -100,10 +86,6 @@ def volume_psnr(neural, test, reference=None) -> float:
     mask = neural[..., 3] > 1e-3
     assert mask.mean() > 0.05, "the view must show the volume"
     return core_module("render.image_metrics").psnr(reference[mask][None], test[mask][None])
-
-
-def rendered(path) -> np.ndarray:
-    return core_module("render.image_files").load_exr(path)[0]
 
 
 def test_an_animation_shows_every_frame_of_the_sequence(blank, plume, tmp_path):
@@ -177,41 +159,11 @@ def test_a_farm_node_renders_frame_n_from_the_saved_file(blank, plume, tmp_path)
     blank.scene.render.film_transparent = True
     blend = tmp_path / "shot.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
-    repo = next(r for r in bpy.context.preferences.extensions.repos if r.module == REPO)
     out = tmp_path / "farm_0024.exr"
-    script = textwrap.dedent(f"""
-        import bpy, addon_utils
-        bpy.context.preferences.extensions.repos.new(name={REPO!r}, module={REPO!r},
-                                                      custom_directory={repo.custom_directory!r}, source="USER")
-        addon_utils.enable({MODULE!r}, default_set=True)
-        bpy.ops.wm.open_mainfile(filepath={str(blend)!r})
-        scene = bpy.context.scene
-        scene.frame_set(24)
-        scene.render.filepath = {str(out)!r}
-        bpy.ops.render.render(write_still=True)
-    """)
-    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    run = farm_render(blend, out, frame=24)
     assert run.returncode == 0 and out.is_file(), run.stderr[-2000:]
     want = cli_render(tmp_path, plume, obj, cam, 24, "farm")
     assert volume_psnr(want, rendered(out)) >= 35.0
-
-
-def fuel_in_front_of_a_camera(context, fuel_asset):
-    """The fuel asset (density x3) where its box maps, a camera looking at it along +y, Cycles."""
-    from mathutils import Vector
-
-    assert bpy.ops.neuvol.import_volume(filepath=str(fuel_asset)) == {"FINISHED"}
-    obj = context.active_object
-    obj.neuvol.density_scale = 3.0
-    scene = context.scene
-    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-    scene.collection.objects.link(cam)
-    scene.camera = cam
-    target = Vector(obj.matrix_world.translation)
-    cam.location = target + Vector((0.0, -6.0 * max(obj.scale), 0.0))
-    cam.rotation_euler = (target - cam.location).to_track_quat("-Z", "Y").to_euler()
-    cycles(scene)
-    return obj, scene
 
 
 def test_border_and_crop_render_their_part(blank, fuel_asset, tmp_path):

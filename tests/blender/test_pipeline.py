@@ -74,8 +74,17 @@ def test_compress_decode_and_cycles_render(blank, volume_io, tmp_path):
     assert s.asset_bytes == (tmp_path / "fuel.nvol").stat().st_size
     assert s.achieved_ratio > 3 and s.psnr_db > 28 and s.status.startswith("done")
     assert addon_module("jobs").job_of(obj) is None
-    # The original is hidden in the viewport after the first asset; renders stay the artist's choice.
-    assert s.original.hide_get() and not s.original.hide_render and not s.original.hide_viewport
+    # After the first asset exactly one of the two renders: the neural object; the original is kept,
+    # excluded, without its file (a packer would ship it), until Show Original compares.
+    objects = addon_module("scene.objects")
+    assert s.embed and len(obj[addon_module("scene.storage").EMBED_KEY]) == s.asset_bytes
+    original_file = s.original.data.get(objects.STASHED_PATH)
+    assert s.original.hide_render and s.original.hide_viewport and not obj.hide_render
+    assert original_file and s.original.data.filepath == ""
+    s.compare_original = True
+    assert not s.original.hide_render and obj.hide_render and s.original.data.filepath == original_file
+    s.compare_original = False
+    assert s.original.hide_render and not obj.hide_render and s.original.data.filepath == ""
 
     assert bpy.ops.neuvol.decode_to_volume(resolution=(16, 12, 8)) == {"FINISHED"}
     decoded = s.decoded

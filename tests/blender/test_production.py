@@ -1,0 +1,232 @@
+"""Neural volumes in scenes as artists build them (issue 28): instances, the artist's compositor,
+several view layers, farms that receive only the .blend, failures that are loud, and the
+render's own evaluation on the thread Blender runs it on."""
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from support.blender import MODULE, bpy, data_file, require_openvdb
+from support.requirements import require_module
+from support.scenes import farm_render, fuel_in_front_of_a_camera, render_still, rendered
+
+pytestmark = pytest.mark.blender
+
+
+def addon_module(name):
+    return sys.modules[f"{MODULE}.addon.{name}"]
+
+
+def _shelve(obj):
+    """Move `obj` into a collection of its own that is not in the scene (as a linked or asset
+    collection is), and return it."""
+    shelf = bpy.data.collections.new("Shelf")
+    for c in list(obj.users_collection):
+        c.objects.unlink(obj)
+    shelf.objects.link(obj)
+    return shelf
+
+
+def test_instances_render_as_the_object_does(blank, fuel_asset, tmp_path):
+    obj, scene = fuel_in_front_of_a_camera(blank, fuel_asset)
+    direct = render_still(scene, tmp_path / "direct.exr")
+    assert direct[..., 3].max() > 0.3
+    shelf = _shelve(obj)
+    assert render_still(scene, tmp_path / "none.exr")[..., 3].max() == 0.0  # not in the scene: not rendered
+
+    holder = bpy.data.objects.new("Holder", None)  # a collection instance (Link/Append of a collection)
+    holder.instance_type, holder.instance_collection = "COLLECTION", shelf
+    scene.collection.objects.link(holder)
+    np.testing.assert_allclose(render_still(scene, tmp_path / "instance.exr"), direct, atol=2e-4)
+
+    # The viewport walks the same placements: two instances, each with its own matrix.
+    second = bpy.data.objects.new("Holder 2", None)
+    second.instance_type, second.instance_collection = "COLLECTION", shelf
+    second.location = (0.0, 0.0, 50.0)
+    scene.collection.objects.link(second)
+    blank.view_layer.update()
+    selection = addon_module("render.selection")
+    found = selection.placements(blank.view_layer.depsgraph, lambda o: selection.wanted(o, selection.NEURAL))
+    assert len(found) == 2 and len({p.key for p in found}) == 2
+    assert sorted(round(p.matrix_world[2, 3] - obj.matrix_world[2][3], 3) for p in found) == [0.0, 50.0]
+    bpy.data.objects.remove(second)
+
+    # Geometry Nodes: Object Info as an instance, on a mesh object.
+    bpy.data.objects.remove(holder)
+    tree = bpy.data.node_groups.new("Instance it", "GeometryNodeTree")
+    tree.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    info, out = tree.nodes.new("GeometryNodeObjectInfo"), tree.nodes.new("NodeGroupOutput")
+    info.transform_space = "RELATIVE"  # the instance where the object is
+    info.inputs["Object"].default_value = obj
+    info.inputs["As Instance"].default_value = True
+    tree.links.new(info.outputs["Geometry"], out.inputs[0])
+    host = bpy.data.objects.new("Host", bpy.data.meshes.new("Host"))
+    host.modifiers.new("Instance", "NODES").node_group = tree
+    scene.collection.objects.link(host)
+    np.testing.assert_allclose(render_still(scene, tmp_path / "nodes.exr"), direct, atol=2e-4)
+
+
+def _artist_compositor(scene, on: bool):
+    """Render Layers -> Invert -> the output, as an artist's grade; switched on or off."""
+    compat = addon_module("compat")
+    if compat.COMPOSITOR_NODE_GROUP:
+        tree = bpy.data.node_groups.new("Grade", "CompositorNodeTree")
+        tree.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+        scene.compositing_node_group = tree
+        layers, output = tree.nodes.new("CompositorNodeRLayers"), tree.nodes.new("NodeGroupOutput")
+        scene.render.use_compositing = on
+    else:
+        scene.use_nodes = True
+        tree = scene.node_tree
+        for node in list(tree.nodes):
+            tree.nodes.remove(node)
+        layers, output = tree.nodes.new("CompositorNodeRLayers"), tree.nodes.new("CompositorNodeComposite")
+        scene.use_nodes = on
+    invert = tree.nodes.new("CompositorNodeInvert")
+    tree.links.new(layers.outputs["Image"], invert.inputs["Color"])
+    tree.links.new(invert.outputs[0], output.inputs[0])
+    return tree
+
+
+def test_the_artists_compositor_stays_theirs(blank, fuel_asset, tmp_path):
+    obj, scene = fuel_in_front_of_a_camera(blank, fuel_asset)
+    scene.render.film_transparent = False
+    plain = render_still(scene, tmp_path / "plain.exr")
+    assert plain[..., 3].min() == 1.0 and np.ptp(plain[..., 0]) > 0.1
+    compositing = addon_module("render.compositing")
+
+    _artist_compositor(scene, on=False)
+    before = compositing.snapshot(scene)
+    off = render_still(scene, tmp_path / "off.exr")
+    np.testing.assert_allclose(off, plain, atol=2e-4)  # switched off: the Invert never ran, the volume is there
+    assert compositing.snapshot(scene) == before and not compositing.is_on(scene)
+
+    if compositing.COMPOSITOR_NODE_GROUP:
+        scene.render.use_compositing = True
+    else:
+        scene.use_nodes = True
+    before = compositing.snapshot(scene)
+    graded = render_still(scene, tmp_path / "graded.exr")
+    # The volume joined the render before the artist's grade: the grade applies to it as well.
+    np.testing.assert_allclose(graded[..., :3], 1.0 - plain[..., :3], atol=2e-3)
+    assert compositing.snapshot(scene) == before
+
+
+def test_one_evaluation_per_frame_whatever_the_view_layers(blank, fuel_asset, tmp_path):
+    obj, scene = fuel_in_front_of_a_camera(blank, fuel_asset)
+    for i in range(3):
+        scene.view_layers.new(f"Layer {i}")
+    calls: list = []
+
+    def count(scene_, depsgraph=None):
+        calls.append(depsgraph.mode if depsgraph is not None else None)
+
+    bpy.app.handlers.frame_change_post.append(count)
+    try:
+        with_volume = render_still(scene, tmp_path / "with.exr")
+        calls_with = list(calls)
+        calls.clear()
+        bpy.data.objects.remove(obj)
+        render_still(scene, tmp_path / "without.exr")
+    finally:
+        bpy.app.handlers.frame_change_post.remove(count)
+    assert with_volume[..., 3].max() > 0.3
+    assert calls_with == calls  # the artist's handler fires as often as without the extension:
+    assert calls.count("RENDER") == 4  # once per view layer, Blender's own evaluation
+
+
+def test_a_render_threads_frame_change_writes_nothing(blank, fuel_asset):
+    """An interactive render calls frame_change_post on its render thread with the render's
+    depsgraph (handler order: render_init, render_pre, then per view layer frame_change_post);
+    the viewport's frame follower must not touch data there."""
+    require_openvdb()
+    obj, scene = fuel_in_front_of_a_camera(blank, fuel_asset)
+    obj.neuvol.final_render = "native"  # a frame change would decode and show a VDB
+    assert obj.neuvol.decoded is not None
+    path = obj.neuvol.decoded.data.filepath
+    obj.neuvol.decoded.data.filepath = ""
+    follower = addon_module("render.frame_sync")
+    worker = threading.Thread(target=follower.on_frame_change, args=(scene,))
+    worker.start()
+    worker.join()
+    assert obj.neuvol.decoded.data.filepath == ""  # nothing written from another thread
+    follower.on_frame_change(scene)  # the main thread's own frame change does show the frame
+    assert obj.neuvol.decoded.data.filepath == path
+
+
+def test_a_blend_alone_renders_and_a_failure_is_loud(blank, fuel_asset, tmp_path):
+    """A farm node: the .blend copied alone renders its embedded volume; a volume whose asset is
+    gone is one stderr line naming it and its file, and the render fails (exit status 1) without
+    writing the frame — unless the preference says to go on."""
+    obj, scene = fuel_in_front_of_a_camera(blank, fuel_asset)
+    external = tmp_path / "external.nvol"
+    shutil.copy(fuel_asset, external)
+    assert bpy.ops.neuvol.import_volume(filepath=str(external)) == {"FINISHED"}
+    lost = blank.active_object
+    lost.name = "Lost Smoke"
+    lost.location.x += 100.0  # out of the camera's view: the frame looks the same with or without it
+    obj.neuvol.embed = True
+    studio, farm = tmp_path / "studio", tmp_path / "farm"
+    studio.mkdir()
+    farm.mkdir()
+    bpy.ops.wm.save_as_mainfile(filepath=str(studio / "shot.blend"))
+    shutil.copy(studio / "shot.blend", farm / "shot.blend")  # the .blend alone
+    external.unlink()
+
+    out = farm / "frame.exr"
+    run = farm_render(farm / "shot.blend", out)
+    assert run.returncode == 1 and not out.exists(), run.stderr[-2000:]
+    errors = [line for line in run.stderr.splitlines() if line.startswith("neuvol: error:") and "Lost Smoke" in line]
+    assert len(errors) == 1 and "external.nvol" in errors[0], run.stderr[-2000:]
+
+    run = farm_render(farm / "shot.blend", out, preferences={"keep_rendering_on_errors": True})
+    assert run.returncode == 0 and out.is_file(), run.stderr[-2000:]
+    assert rendered(out)[..., 3].max() > 0.3  # the embedded volume came with the file
+
+
+def test_a_farm_pack_holds_what_the_render_needs(blank, tmp_path):
+    """Blender Asset Tracer (what Flamenco packs with) on a compressed scene: the embedded asset
+    needs nothing, and the source cache of the original that no longer renders is not shipped."""
+    require_openvdb()
+    require_module("torch")
+    bat = shutil.which("bat", path=str(Path(sys.executable).parent))
+    assert bat, "blender-asset-tracer is in requirements.txt"
+    assert bpy.ops.neuvol.import_volume(filepath=str(data_file("fuel_64x33x32_uint8.raw"))) == {"FINISHED"}
+    obj = blank.active_object
+    blend = tmp_path / "shot.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    original = obj.neuvol.original
+    assert original is not None and original.data.filepath
+
+    def packed(tag: str) -> list[str]:
+        """The files `bat pack` ships for the saved .blend, besides the .blend and its pack-info."""
+        bpy.ops.wm.save_mainfile()
+        target = tmp_path / f"pack_{tag}"
+        run = subprocess.run([bat, "pack", str(blend), str(target)], capture_output=True, text=True, timeout=120)
+        assert run.returncode == 0, run.stderr[-2000:]
+        return sorted(str(p.relative_to(target)) for p in target.rglob("*")
+                      if p.is_file() and p.name not in ("shot.blend", "pack-info.txt"))
+
+    assert any(name.endswith(".vdb") for name in packed("before"))  # before: the original's cache
+    assert bpy.ops.neuvol.compress(ratio=4, epochs=1, device="cpu") == {"FINISHED"}
+    assert obj.neuvol.embed
+    assert packed("after") == []  # after: the asset is in the .blend, the original lets go of its file
+
+
+def test_embedding_again_keeps_every_byte(blank, fuel_asset):
+    """Retraining re-embeds over the old copy; Blender copies bytes assigned to an existing bytes
+    ID property only up to the first NUL, so the old copy must go first."""
+    assert bpy.ops.neuvol.import_volume(filepath=str(fuel_asset)) == {"FINISHED"}
+    obj = blank.active_object
+    storage = addon_module("scene.storage")
+    data = fuel_asset.read_bytes()
+    assert b"\0" in data
+    for _ in range(2):
+        storage.set_embedded(obj, data)
+        assert storage.embedded_bytes(obj) == data
