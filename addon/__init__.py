@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import compat, handlers, jobs, preferences, properties
+from . import compat, handlers, jobs, package, preferences, properties
 from .jobs import training_input, training_python
 from .operators import compress, decode, files, import_volume, render_image, tf_presets
 from .render import final, frame_sync, glsl_backend, renderer_cache, viewport
@@ -26,6 +26,7 @@ _registered: list = []  # (module, its classes registered so far), undone in rev
 
 def register() -> None:
     compat.expose_bundled_modules()  # OpenVDB for .vdb reading and writing (Blender 4.5+)
+    package.use_user_caches()
     for module in MODULES:
         classes = []
         _registered.append((module, classes))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import sys
 import tempfile
 import uuid
 from pathlib import Path
@@ -59,3 +60,15 @@ def preferences():
     """The extension's preferences (addon/preferences.py), or None when it is not enabled."""
     addon = bpy.context.preferences.addons.get(ROOT_PACKAGE)
     return addon.preferences if addon is not None else None
+
+
+def use_user_caches() -> None:
+    """numba's compiled-kernel cache into the extension's user directory, not its install folder:
+    `cache=True` writes beside the source, which an extension update replaces and which may be
+    read-only. Set before numba is imported (it reads the variable once); the training child
+    inherits it. A cache directory the user or a farm set already is kept. (The emulator's and
+    NVRTC's kernels go to $NEUVOL_CACHE_DIR or the user's cache folder already: core/backends/nvrtc.py.)"""
+    os.environ.setdefault("NUMBA_CACHE_DIR", str(user_dir("numba")))
+    numba = sys.modules.get("numba")
+    if numba is not None and not numba.config.CACHE_DIR:
+        numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]

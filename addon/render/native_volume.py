@@ -4,9 +4,15 @@ like any smoke cache. A farm node needs only the .blend and the asset.
 
 Decoded frames are kept in `neuvol_cache/<blend name>/` next to the .blend (the extension's
 cache folder while the file is unsaved, or where that folder cannot be written), named by a
-digest of the asset, the time and the resolution, so rendering a frame again reuses its file
-and a retrained asset never does. The folder stays under the scene's *Native Cache* size: the
-least recently used files go first, never the one in use.
+digest of the asset, the time and the resolution — not the object's name, so a rename does not
+decode again — so rendering a frame again reuses its file and a retrained asset never does. What
+this process decoded stays under the scene's *Native Cache* size: its least recently used files
+go first, never the one in use, and never a file another process wrote (farm nodes rendering one
+.blend share the folder and would otherwise delete each other's frames mid-render).
+
+Each neural object drives its own decoded object (parented to it): a duplicate (Shift+D copies
+the pointer) gets one of its own the first time it shows a frame; the material is found on the
+decoded object, so a renamed object keeps it.
 
 Density. The Volume object's local space is the asset's voxel space (one unit per asset voxel,
 whatever resolution is decoded) and its density is integrated in object space (`render.space`
@@ -45,6 +51,7 @@ CACHE_FOLDER = "neuvol_cache"
 WORLD_NAME = "neuvol World"
 
 _digests: dict[int, tuple[object, str]] = {}
+_written: set[Path] = set()  # the frames this process decoded: the only ones `trim` may delete
 
 
 def cache_folder() -> Path:
@@ -70,10 +77,11 @@ def _digest(asset) -> str:
     return cached[1]
 
 
-def frame_file(obj, asset, time: float | None, dims: tuple[int, int, int]) -> Path:
+def frame_file(asset, time: float | None, dims: tuple[int, int, int]) -> Path:
+    """The cache file of the asset's frame at `time` decoded at `dims` (the same content whatever
+    object shows it)."""
     key = f"{_digest(asset)}|{dims}|{'still' if time is None else f'{time:.4f}'}"
-    name = f"{bpy.path.clean_name(obj.name)}_{hashlib.sha1(key.encode()).hexdigest()[:16]}.vdb"
-    return cache_folder() / name
+    return cache_folder() / f"frame_{hashlib.sha1(key.encode()).hexdigest()[:20]}.vdb"
 
 
 def voxel_index_to_local(dims: tuple[int, int, int], asset_dims: tuple[int, int, int]) -> np.ndarray:
@@ -103,10 +111,13 @@ def decode_frame(obj, asset, time: float | None, dims, path: Path, sampler=None)
                   index_to_world=voxel_index_to_local(dims, asset.dims), sampler=sampler)
 
 
-def trim(folder: Path, limit_bytes: int, keep: set[Path]) -> int:
-    """Delete the least recently used VDBs until the folder holds at most `limit_bytes`; how many."""
+def trim(folder: Path, limit_bytes: int, keep: set[Path], mine: set[Path]) -> int:
+    """Delete the least recently used of `mine` (the VDBs this process wrote) until those in the
+    folder hold at most `limit_bytes`; how many."""
     files = []
     for p in folder.glob("*.vdb"):
+        if p not in mine:
+            continue
         try:
             st = p.stat()
         except OSError:
@@ -140,12 +151,14 @@ def ensure_world(scene) -> bool:
     return True
 
 
-def volume_material(obj):
-    """The object's decoded-volume material: a Principled Volume whose Density follows the
-    object's Density Scale (a driver with a plain expression, so it needs no Python on a farm)."""
-    name = f"{obj.name} decoded"
-    material = bpy.data.materials.get(name)
+def volume_material(obj, decoded):
+    """The decoded object's material (made on first use): a Principled Volume whose Density
+    follows the object's Density Scale (a driver with a plain expression, so it needs no Python
+    on a farm)."""
+    material = next((m for m in decoded.data.materials if m is not None and m.node_tree is not None
+                     and any(n.bl_idname == "ShaderNodeVolumePrincipled" for n in m.node_tree.nodes)), None)
     if material is None:
+        name = f"{obj.name} decoded"
         material = node_material(name)
         nodes = material.node_tree.nodes
         for node in list(nodes):
@@ -179,14 +192,14 @@ def show_file(obj, path: str, asset_dims):
         except ValueError:  # another drive on Windows
             pass
     decoded = obj.neuvol.decoded
-    if decoded is None or decoded.type != "VOLUME" or not decoded.users_collection:
+    if decoded is None or decoded.type != "VOLUME" or not decoded.users_collection or decoded.parent != obj:
         decoded = native_volume_object(bpy.context, f"{obj.name} decoded", stored, obj, in_unit_box=True)
-        obj.neuvol.decoded = decoded
+        obj.neuvol.decoded = decoded  # a duplicate's pointer still named its original's: it gets its own
     if decoded.data.filepath != stored:
         decoded.data.filepath = stored
     decoded.matrix_basis = Matrix(voxel_space_to_cube(asset_dims).tolist())
     decoded.data.render.space = "OBJECT"
-    material = volume_material(obj)
+    material = volume_material(obj, decoded)
     if material.name not in decoded.data.materials:
         decoded.data.materials.clear()
         decoded.data.materials.append(material)
@@ -209,7 +222,7 @@ def show_frame(scene, obj) -> Path:
     asset = load_object_asset(obj)
     time = object_time(obj, scene)
     dims = decode_dims(obj, asset)
-    path = frame_file(obj, asset, time, dims)
+    path = frame_file(asset, time, dims)
     if path.is_file():
         os.utime(path)  # most recently used
     else:
@@ -218,10 +231,11 @@ def show_frame(scene, obj) -> Path:
             decode_frame(obj, asset, time, dims, path, sampler)
         finally:
             sampler.close()
+        _written.add(path)
     show_file(obj, str(path), asset.dims)
     if obj.neuvol.decoded.data.is_sequence:
         obj.neuvol.decoded.data.is_sequence = False
-    trim(path.parent, scene.neuvol.native_cache_mb * 2**20, {path})
+    trim(path.parent, scene.neuvol.native_cache_mb * 2**20, {path}, _written)
     return path
 
 

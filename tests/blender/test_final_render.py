@@ -284,8 +284,15 @@ def test_the_native_cache_keeps_under_its_bound(tmp_path):
         f.write_bytes(b"x" * 1000)
         os.utime(f, (time.time() - 100 + i, time.time() - 100 + i))
     keep = tmp_path / "f0.vdb"
-    assert trim(tmp_path, 2500, {keep}) == 4
+    mine = {tmp_path / f"f{i}.vdb" for i in range(6)}
+    assert trim(tmp_path, 2500, {keep}, mine) == 4
     assert sorted(p.name for p in tmp_path.glob("*.vdb")) == ["f0.vdb", "f5.vdb"]
+    # Another process's frames (a farm node sharing the folder) are never deleted, however old.
+    for i in range(6, 9):
+        (tmp_path / f"f{i}.vdb").write_bytes(b"x" * 1000)
+        os.utime(tmp_path / f"f{i}.vdb", (time.time() - 1000, time.time() - 1000))
+    assert trim(tmp_path, 0, {keep}, mine) == 1
+    assert sorted(p.name for p in tmp_path.glob("*.vdb")) == ["f0.vdb", "f6.vdb", "f7.vdb", "f8.vdb"]
 
 
 def test_object_motion_and_frame_offset_are_honoured(blank, plume, tmp_path):

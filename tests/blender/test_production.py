@@ -3,6 +3,7 @@ several view layers, farms that receive only the .blend, failures that are loud,
 render's own evaluation on the thread Blender runs it on."""
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -230,3 +231,32 @@ def test_embedding_again_keeps_every_byte(blank, fuel_asset):
     for _ in range(2):
         storage.set_embedded(obj, data)
         assert storage.embedded_bytes(obj) == data
+
+
+def test_duplicates_and_renames_of_native_volumes(blank, fuel_asset):
+    """Shift+D copies the decoded-object pointer: the duplicate gets a decoded object of its own;
+    a rename neither decodes again nor adds a material."""
+    require_openvdb()
+    obj, scene = fuel_in_front_of_a_camera(blank, fuel_asset)
+    obj.neuvol.final_render = "native"
+    decoded = obj.neuvol.decoded
+    assert decoded is not None and decoded.parent == obj
+    native = addon_module("render.native_volume")
+    frame, materials = decoded.data.filepath, len(bpy.data.materials)
+
+    obj.name = "Renamed Smoke"
+    assert native.show_frames(scene, render=False) == 1
+    assert obj.neuvol.decoded == decoded and decoded.data.filepath == frame  # the same file: no new decode
+    assert len(bpy.data.materials) == materials
+
+    copy = obj.copy()  # what Shift+D makes of the Empty: the same settings, the same pointer
+    scene.collection.objects.link(copy)
+    assert copy.neuvol.decoded == decoded
+    assert native.show_frames(scene, render=False) == 2
+    assert copy.neuvol.decoded != decoded and copy.neuvol.decoded.parent == copy
+    assert obj.neuvol.decoded == decoded and decoded.parent == obj
+    assert copy.neuvol.decoded.data.materials[0] != decoded.data.materials[0]  # its own Density Scale driver
+    # The decodes ran numba's cached kernels: their cache is in the user directory, not the install folder.
+    install = Path(sys.modules[MODULE].__file__).parent
+    assert not list(install.rglob("*.nbi")) and not list(install.rglob("*.nbc"))
+    assert list(Path(os.environ["NUMBA_CACHE_DIR"]).rglob("*.nbi"))
