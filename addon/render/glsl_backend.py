@@ -1,7 +1,10 @@
 """The GLSL ray marcher on Blender's GPU (any vendor: OpenGL, Metal, Vulkan), through the `gpu`
-module: shaders from glsl/ built per network shape (core/backends/glsl.py), the asset's latent
-grids and weights uploaded once, and a frame marched into offscreen textures, which the viewport
-overlay draws as they are (no read-back) and Render Neural Volume reads back, tile by tile.
+module: shaders from glsl/ built once per network variant (core/backends/glsl.py: the network's
+shape, mode and shading) and shared by every asset, object, training snapshot and retrain of that
+shape; the asset's latent grids and weights uploaded once; a frame marched into offscreen
+textures, which the viewport overlay draws as they are (no read-back) and Render Neural Volume
+reads back, tile by tile. The frame's textures, framebuffer and uniform buffer are made once per
+size and updated in place after that (the transfer-function and skip textures when they change).
 
 Registered as the "gpu" backend of core/backends (`BACKEND`, at `register()`). Everything here runs on
 Blender's main thread, where its GPU context is: the backend says so (`main_thread`), and the
@@ -22,6 +25,7 @@ from ...core.errors import BackendError, KernelCompileError
 from ...core.render.cpu_renderer import RenderResult, RenderSettings
 from ...core.render.frame_setup import check_box, empty_bricks, skip_distances
 
+MAX_TARGETS = 16  # frame texture sets kept per renderer (a few views x scales x placements)
 TILE = 1024  # largest offscreen tile: one draw per tile keeps each under GPU watchdogs (Windows: 2 s)
 SOFTWARE = ("llvmpipe", "softpipe", "swiftshader", "swrast", "basic render", "software")
 
@@ -43,6 +47,10 @@ def _read(texture, h: int, w: int, channels: int) -> np.ndarray:
     buf = texture.read()
     buf.dimensions = h * w * channels
     return np.frombuffer(buf, dtype=np.float32).reshape(h, w, channels).copy()
+
+
+_shaders: dict = {}  # GlslVariant -> GPUShader, for every renderer
+compiles = [0]       # how many shaders were built (the tests count them)
 
 
 def _quad(shader):
@@ -99,11 +107,12 @@ class GlslRenderer:
                 self._latent.append(_texture((1, 1, 1), "RGBA8", np.zeros(4)))
         self._weights = None
         self._net = None
-        self._shaders: dict = {}
-        self._frame: dict = {}
+        self._targets: dict = {}   # (slot, w, h) -> (Marched, its framebuffer), the most recent last
+        self._ubo = None           # the frame's uniform buffer, updated per draw
+        self._inputs: dict = {}    # "tf" / "skip" -> (content key, texture)
 
     def close(self) -> None:
-        self._latent, self._shaders, self._weights, self._net, self._frame = [], {}, None, None, {}
+        self._latent, self._weights, self._net, self._targets, self._ubo, self._inputs = [], None, None, {}, None, {}
 
     def _weights_resource(self, v: glsl.GlslVariant):
         if v.weights_in_ubo:
@@ -116,9 +125,9 @@ class GlslRenderer:
         return self._weights
 
     def shader(self, v: glsl.GlslVariant):
-        """The variant's shader, built once; a compile failure is a KernelCompileError with the
-        compiler's log ("auto" falls back to the CPU with it, once)."""
-        if v not in self._shaders:
+        """The variant's shader, built once for all renderers; a compile failure is a
+        KernelCompileError with the compiler's log ("auto" falls back to the CPU with it, once)."""
+        if v not in _shaders:
             info = gpu.types.GPUShaderCreateInfo()
             info.typedef_source(glsl.typedefs(v))
             info.uniform_buf(0, "FrameData", "frame")
@@ -137,10 +146,19 @@ class GlslRenderer:
             info.vertex_source(glsl.vertex_source())
             info.fragment_source(glsl.fragment_source(v))
             try:
-                self._shaders[v] = gpu.shader.create_from_info(info)
+                _shaders[v] = gpu.shader.create_from_info(info)
             except Exception as exc:  # noqa: BLE001 - Blender raises a plain Exception with the log
                 raise KernelCompileError(f"Blender's GPU module rejected {v.name}", str(exc)) from None
-        return self._shaders[v]
+            compiles[0] += 1
+        return _shaders[v]
+
+    def _input(self, name: str, size: tuple, fmt: str, data: np.ndarray):
+        """A small input texture, made again only when its content changes."""
+        key = (size, fmt, hash(np.ascontiguousarray(data, dtype=np.float32).tobytes()))
+        kept = self._inputs.get(name)
+        if kept is None or kept[0] != key:
+            kept = self._inputs[name] = (key, _texture(size, fmt, data))
+        return kept[1]
 
     def _prepare(self, camera, tf, settings, box, time):
         """The shader and this frame's resources (uniform buffer contents without the tile)."""
@@ -156,25 +174,40 @@ class GlslRenderer:
         skip = skip_distances(empty_bricks(self.asset.bricks, tf, settings, texture))
         a, b, _, _ = self.asset.time_weights(time)
         frame = glsl.frame_ubo(v, self.asset, camera, tf, settings, box, time, skip)
-        tf_tex = _texture((texture.shape[0],), "RGBA32F", texture)
-        skip_tex = (_texture(skip.shape[::-1], "R32F", skip.astype(np.float32)) if skip is not None
-                    else _texture((1, 1, 1), "R32F", np.zeros(1)))
+        tf_tex = self._input("tf", (texture.shape[0],), "RGBA32F", texture)
+        skip_tex = (self._input("skip", skip.shape[::-1], "R32F", skip.astype(np.float32)) if skip is not None
+                    else self._input("skip", (1, 1, 1), "R32F", np.zeros(1)))
         return v, shader, frame, (self._latent[a], self._latent[b], tf_tex, skip_tex)
 
-    def _draw_tile(self, v, shader, frame: bytes, textures, x0: int, y0: int, w: int, h: int) -> Marched:
-        rgba = _texture((w, h), "RGBA32F")
-        view = _texture((w, h), "R32F")
-        window = _texture((w, h), "R32F")
-        fb = gpu.types.GPUFrameBuffer(color_slots=(rgba, view, window))
-        # The frame's buffers must outlive the draw: Blender frees a GPU object with its Python one.
-        self._frame = {"frame": gpu.types.GPUUniformBuf(glsl.with_tile(frame, x0, y0)), "textures": textures}
+    def _target(self, slot, w: int, h: int):
+        """The slot's w x h frame textures and their framebuffer, made once: a marched frame stays
+        valid until the slot's next march of that size (the one drawn next). The least recently
+        used beyond MAX_TARGETS are let go (previews of closed views)."""
+        key = (slot, w, h)
+        target = self._targets.pop(key, None)
+        if target is None:
+            marched = Marched(_texture((w, h), "RGBA32F"), _texture((w, h), "R32F"), _texture((w, h), "R32F"))
+            target = (marched, gpu.types.GPUFrameBuffer(color_slots=(marched.rgba, marched.depth,
+                                                                     marched.window_depth)))
+        self._targets[key] = target
+        while len(self._targets) > MAX_TARGETS:
+            self._targets.pop(next(iter(self._targets)))
+        return target
+
+    def _draw_tile(self, v, shader, frame: bytes, textures, x0: int, y0: int, w: int, h: int, slot=None) -> Marched:
+        marched, fb = self._target(slot, w, h)
+        data = glsl.with_tile(frame, x0, y0)
+        if self._ubo is None:
+            self._ubo = gpu.types.GPUUniformBuf(data)
+        else:
+            self._ubo.update(data)
         with fb.bind():
             fb.clear(color=(0.0, 0.0, 0.0, 0.0))
             gpu.state.depth_test_set("NONE")  # 4.2 leaves it on after a render
             gpu.state.depth_mask_set(False)
             gpu.state.blend_set("NONE")
             shader.bind()
-            shader.uniform_block("frame", self._frame["frame"])
+            shader.uniform_block("frame", self._ubo)
             resource = self._weights_resource(v)
             if v.weights_in_ubo:
                 shader.uniform_block("net", resource)
@@ -183,12 +216,12 @@ class GlslRenderer:
             for name, tex in zip(("latent_a", "latent_b", "tf", "skip"), textures):
                 shader.uniform_sampler(name, tex)
             _quad(shader).draw(shader)
-        return Marched(rgba, view, window)
+        return marched
 
-    def march(self, camera, tf, settings=None, box_to_world=None, time: float | None = None) -> Marched:
+    def march(self, camera, tf, settings=None, box_to_world=None, time: float | None = None, slot=None) -> Marched:
         """The frame into GPU textures, for drawing (the overlay): one draw, however large."""
         v, shader, frame, textures = self._prepare(camera, tf, settings, box_to_world, time)
-        return self._draw_tile(v, shader, frame, textures, 0, 0, camera.width, camera.height)
+        return self._draw_tile(v, shader, frame, textures, 0, 0, camera.width, camera.height, slot)
 
     def render(self, camera, tf, settings=None, box_to_world=None, time: float | None = None):
         """RenderResult like core.render.cpu_renderer.render (premultiplied RGBA rows top-down, view depth,
@@ -205,7 +238,6 @@ class GlslRenderer:
                 m = self._draw_tile(v, shader, frame, textures, x0, y0, tw, th)
                 colour[y0:y0 + th, x0:x0 + tw] = _read(m.rgba, th, tw, 4)
                 depth[y0:y0 + th, x0:x0 + tw] = _read(m.depth, th, tw, 1)[..., 0]
-        self._frame = {}
         colour, depth = colour[::-1], depth[::-1]  # GL rows are bottom-up
         depth = np.where(depth >= glsl.NO_DEPTH * 0.5, np.inf, depth).astype(np.float32)
         return RenderResult(np.ascontiguousarray(colour), np.ascontiguousarray(depth), 0,
@@ -224,5 +256,6 @@ def register() -> None:
 
 
 def unregister() -> None:
+    _shaders.clear()
     if BACKEND.name in backends.devices():
         backends.unregister(BACKEND.name)

@@ -162,7 +162,8 @@ class Preview:
             return True
         obj = placement.obj
         marched = renderer.march(view_camera(region, region_3d, scale), transfer_function(obj), composite_settings(obj),
-                                 box_to_world(placement.matrix_world), object_time(obj, asset=renderer.asset))
+                                 box_to_world(placement.matrix_world), object_time(obj, asset=renderer.asset),
+                                 slot=id(self))
         if marched is None:
             self.marched, self.marched_scale = None, 0
             return False

@@ -237,13 +237,15 @@ class AssetRenderer(_Fallback):
             box = np.eye(4) if box_to_world is None else box_to_world
             return cpu_render(self.field(time), camera, tf, settings, box, progress)
 
-    def march(self, camera, tf, settings=None, box_to_world=None, time: float | None = None):
+    def march(self, camera, tf, settings=None, box_to_world=None, time: float | None = None, slot=None):
         """The frame left on the GPU for drawing (the "gpu" backend's `march`), or None where the
-        backend has none (the CPU, CUDA) or has just fallen back: then use render()."""
+        backend has none (the CPU, CUDA) or has just fallen back: then use render(). Frames of
+        one `slot` (e.g. one viewport's preview of one placement) reuse their textures: the
+        previous frame of that slot is overwritten, other slots' are not."""
         with self.lock:
             if self.gpu is None or not hasattr(self.gpu, "march"):
                 return None
-            return self._try_gpu(lambda g: g.march(camera, tf, settings, box_to_world, time))
+            return self._try_gpu(lambda g: g.march(camera, tf, settings, box_to_world, time, slot))
 
 
 def _on(device_factory):

@@ -153,6 +153,37 @@ def test_the_overlay_draws_a_marched_frame_like_the_cpu_preview(gpu_ready):
     assert core_module("render.image_metrics").psnr(ref.rgba, drawn) >= 40.0
 
 
+def _read_rgba(marched, cam) -> np.ndarray:
+    buf = marched.rgba.read()
+    buf.dimensions = cam.width * cam.height * 4
+    return np.array(buf, dtype=np.float32).reshape(cam.height, cam.width, 4)
+
+
+def test_one_shader_per_network_variant_and_frames_reuse_their_textures(gpu_ready):
+    """A training snapshot, a retrain or another object of the same network shape compiles
+    nothing; a view's next frame goes into its textures, another view's into its own."""
+    glsl_backend = addon_module("render.glsl_backend")
+    asset = trained()
+    snapshot = core_module("asset.format").load_asset_bytes(asset.to_bytes())  # a new Asset object, same shape
+    tf = core_module("render.transfer").resolve_tf("fire")
+    box, near, far = asset.normalised_to_world(), camera(asset), camera(asset)
+    far.view_matrix = far.view_matrix.copy()
+    far.view_matrix[2, 3] -= 0.5  # the camera moved back a little
+    first = glsl_backend.GlslRenderer(asset)
+    first_frame = first.march(near, tf, None, box, slot="view A")
+    compiled = glsl_backend.compiles[0]
+    second = glsl_backend.GlslRenderer(snapshot)
+    second.march(near, tf, None, box, slot="view A")
+    assert glsl_backend.compiles[0] == compiled  # the shader of that variant was reused
+    shown = _read_rgba(first_frame, near).copy()
+    moved = first.march(far, tf, None, box, slot="view A")
+    assert moved.rgba is first_frame.rgba  # updated in place
+    other = first.march(near, tf, None, box, slot="view B")
+    assert other.rgba is not moved.rgba
+    np.testing.assert_array_equal(_read_rgba(other, near), shown)  # view B: its own frame
+    assert np.abs(_read_rgba(moved, far) - shown).max() > 0.05  # view A still shows its moved frame
+
+
 def test_gpu_is_a_device_auto_skips_on_a_software_rasteriser(gpu_ready):
     backends = core_module("backends")
     assert "gpu" in backends.devices()
