@@ -36,7 +36,9 @@ import numpy as np
 from mathutils import Matrix
 
 from ...core.errors import NeuvolError
+from .. import jobs
 from ..compat import node_material, openvdb_status
+from ..jobs.worker import WorkerJob
 from ..package import cache_dir
 from ..reporting import notice_once
 from ..scene.objects import native_volume_object
@@ -103,7 +105,7 @@ def decode_dims(obj, asset) -> tuple[int, int, int]:
     return res if all(res) else tuple(int(d) for d in asset.dims)
 
 
-def decode_frame(obj, asset, time: float | None, dims, path: Path, sampler=None) -> None:
+def decode_frame(asset, time: float | None, dims, path: Path, sampler=None) -> None:
     """Write the asset at `time` to `path` (atomically: all or nothing)."""
     from ...core.evaluation.to_files import write_decoded  # numba: loaded at the first decode, not at start-up
 
@@ -217,18 +219,49 @@ def sync_render_visibility(obj) -> None:
             decoded.hide_render = hidden
 
 
-def show_frame(scene, obj) -> Path:
-    """Decode (or reuse) the object's frame at the scene's current frame and show it."""
+def _decode_job(scene, obj, asset, time, dims, path: Path) -> jobs.Job:
+    """Decode one frame on a worker thread; its finish shows it (if the object still wants that
+    frame) and keeps the cache under its bound."""
+    sampler = point_sampler(asset)  # chosen here, on the main thread: it follows the Render Device
+    limit = scene.neuvol.native_cache_mb * 2**20
+
+    def work(job):
+        try:
+            decode_frame(asset, time, dims, path, sampler)
+        finally:
+            sampler.close()
+        _written.add(path)
+
+    def finish(job, current) -> str:
+        if current is not None and path.is_file():
+            show_file(current, str(path), asset.dims)
+            if current.neuvol.decoded.data.is_sequence:
+                current.neuvol.decoded.data.is_sequence = False
+            trim(path.parent, limit, {path}, _written)
+        return f"{job.label}: native volume frame decoded into {path.name}"
+
+    return jobs.Job("Decoding", obj.name, WorkerJob(work), finish=finish, object_uid=obj.session_uid)
+
+
+def show_frame(scene, obj, wait: bool = True) -> Path | None:
+    """Show the object's frame at the scene's current frame: at once when it is decoded already;
+    else decoded here (`wait`: renders and scripts) or by a background job that shows it when done
+    (the viewport: the UI never stalls, the neural preview shows meanwhile); the file, or None
+    while its job runs."""
     asset = load_object_asset(obj)
     time = object_time(obj, scene)
     dims = decode_dims(obj, asset)
     path = frame_file(asset, time, dims)
     if path.is_file():
         os.utime(path)  # most recently used
+    elif not wait:
+        if jobs.job_of(obj, "Decoding") is None:
+            jobs.start(_decode_job(scene, obj, asset, time, dims, path))
+        return None
     else:
         sampler = point_sampler(asset)
         try:
-            decode_frame(obj, asset, time, dims, path, sampler)
+            decode_frame(asset, time, dims, path, sampler)
         finally:
             sampler.close()
         _written.add(path)
@@ -255,7 +288,7 @@ def show_frames(scene, render: bool) -> int:
     failures = []
     for obj in objects:  # each on its own: one broken asset does not keep the others' frames
         try:
-            show_frame(scene, obj)
+            show_frame(scene, obj, wait=render or bpy.app.background)
         except Exception as e:  # noqa: BLE001 - collected and raised below
             reason = str(e) if isinstance(e, NeuvolError) else f"{type(e).__name__}: {e}"
             failures.append(f"native volume of {obj.name!r} not shown: {reason}")

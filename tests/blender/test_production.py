@@ -260,3 +260,20 @@ def test_duplicates_and_renames_of_native_volumes(blank, fuel_asset):
     install = Path(sys.modules[MODULE].__file__).parent
     assert not list(install.rglob("*.nbi")) and not list(install.rglob("*.nbc"))
     assert list(Path(os.environ["NUMBA_CACHE_DIR"]).rglob("*.nbi"))
+
+
+def test_a_viewport_frame_is_decoded_in_the_background(blank, fuel_asset):
+    """Switching to Native Volume or changing frames in the UI starts a job instead of stalling;
+    its finish shows the frame, and the next time the frame is shown at once."""
+    require_openvdb()
+    obj, scene = fuel_in_front_of_a_camera(blank, fuel_asset)
+    native, jobs = addon_module("render.native_volume"), addon_module("jobs")
+    obj.neuvol.decode_resolution = (9, 8, 7)  # a frame nobody decoded yet
+    assert native.show_frame(scene, obj, wait=False) is None
+    job = jobs.job_of(obj, "Decoding")
+    assert job is not None and obj.neuvol.decoded is None
+    job.work.wait()
+    jobs.tick()  # what the timer does in the UI
+    assert jobs.job_of(obj, "Decoding") is None
+    path = native.show_frame(scene, obj, wait=False)
+    assert path is not None and bpy.path.abspath(obj.neuvol.decoded.data.filepath) == str(path)
