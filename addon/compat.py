@@ -28,6 +28,8 @@ refuses to register a property that names it."""
 
 COMPOSITOR_NODE_GROUP: bool = "compositing_node_group" in bpy.types.Scene.bl_rna.properties
 """5.0 keeps the compositor in a node group ending in a Group Output; 4.2-4.5 in scene.node_tree."""
+COMPOSITOR_MATH: str = "ShaderNodeMath" if COMPOSITOR_NODE_GROUP else "CompositorNodeMath"
+"""The compositor's Math node: 5.0 shares the shader one."""
 
 
 def node_material(name: str):

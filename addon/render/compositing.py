@@ -1,11 +1,17 @@
 """Neural renders into the scene's render, in its compositor — the artist's compositor stays theirs.
 
-For each view layer that renders neural objects, two float Images hold the merged neural render
-of that layer at the frame being rendered (`final.py`): premultiplied RGBA and view depth (where a
-ray's opacity first reached the depth threshold; docs/rendering.md §8). Per pixel, whichever is
-nearer — that depth or the render's Z pass — is in front: two Alpha Over nodes make "volume over
-scene" and "scene over volume", and a Z Combine (without its alpha mix, which is a straight-alpha
-blend and would darken premultiplied colour) picks one by depth.
+For each view layer that renders neural objects, `final.py` marches the layer's volumes at the
+frame being rendered in SLABS slabs of view depth between the nearest and the farthest point of
+their boxes, and fills one float Image per slab (premultiplied RGBA of that slab alone) and one
+with the slabs' depth range (R: the first slab's near depth d0, G: 1 / slab thickness). Per pixel
+the compositor lays each slab over the scene as far as it lies in front of the render's surface
+(the Z pass Z): with u = (Z − d0) / thickness, slab k's factor is clamp(u − k, 0, 1), and from the
+farthest slab to the nearest, Alpha Over (premultiplied, that factor) puts it over what is behind.
+So the volume in front of a surface covers it and the volume behind it is hidden — a plane through
+the middle of a cloud shows the front half over the plane — to within the part of one slab, which
+is interpolated linearly; a wall behind the cloud shows through all of it, a pillar in front hides
+it. Image pixels are read when the compositor runs (after the last view layer); node values are
+copied when the render starts, which is why the per-frame depths travel in an Image.
 
 Where the volume enters: right after the Render Layers node of its view layer. Everything the
 artist's nodes took from that node's Image output they now take from the composite, so their
@@ -28,7 +34,7 @@ from dataclasses import dataclass, field
 
 import bpy
 
-from ..compat import COMPOSITOR_NODE_GROUP
+from ..compat import COMPOSITOR_NODE_GROUP, COMPOSITOR_MATH
 
 PREFIX = "neuvol "
 RENDER_LAYERS = "CompositorNodeRLayers"
@@ -39,8 +45,8 @@ class Layer:
     """One view layer's neural render at this frame, as the compositor reads it."""
 
     view_layer: str
-    rgba: object   # bpy Image, premultiplied
-    depth: object  # bpy Image, view depth in R, G and B
+    slabs: list    # bpy Images, premultiplied RGBA of each slab of depth, nearest first
+    range: object  # bpy Image: R the first slab's near view depth, G 1 / slab thickness
 
 
 @dataclass
@@ -85,10 +91,10 @@ def snapshot(scene) -> dict:
 
 
 def _over_inputs(over):
-    """(background, foreground) sockets: named in 5.0, (Fac, Image, Image) before."""
+    """(factor, background, foreground) sockets: named in 5.0, (Fac, Image, Image) before."""
     if "Background" in over.inputs:
-        return over.inputs["Background"], over.inputs["Foreground"]
-    return over.inputs[1], over.inputs[2]
+        return over.inputs["Factor"], over.inputs["Background"], over.inputs["Foreground"]
+    return over.inputs[0], over.inputs[1], over.inputs[2]
 
 
 def _output(tree):
@@ -136,31 +142,43 @@ def _node(tree, kind: str, name: str, x: float, y: float):
     return node
 
 
+def _math(tree, name: str, operation: str, x: float, y: float, clamp: bool = False):
+    node = _node(tree, COMPOSITOR_MATH, name, x, y)
+    node.operation, node.use_clamp = operation, clamp
+    return node
+
+
 def _composite(tree, render_layers, layer: Layer):
-    """Our nodes laying `layer` over (and under) the image of `render_layers`; their output socket."""
+    """Our nodes laying `layer`'s slabs over the image of `render_layers` as far as each lies in
+    front of its Z pass (the module docstring); their output socket."""
     image, depth = render_layers.outputs["Image"], render_layers.outputs["Depth"]
     x, y, tag = render_layers.location.x + 250, render_layers.location.y - 300, render_layers.name
     links = tree.links
-    rgba = _node(tree, "CompositorNodeImage", f"{tag} image", x, y)
-    rgba.image = layer.rgba
-    z = _node(tree, "CompositorNodeImage", f"{tag} depth", x, y - 150)
-    z.image = layer.depth
-    front = _node(tree, "CompositorNodeAlphaOver", f"{tag} in front", x + 200, y)
-    behind = _node(tree, "CompositorNodeAlphaOver", f"{tag} behind", x + 200, y - 150)
-    links.new(image, _over_inputs(front)[0])
-    links.new(rgba.outputs["Image"], _over_inputs(front)[1])
-    links.new(rgba.outputs["Image"], _over_inputs(behind)[0])
-    links.new(image, _over_inputs(behind)[1])
-    pick = _node(tree, "CompositorNodeZcombine", f"{tag} nearer", x + 400, y)
-    if "Use Alpha" in pick.inputs:  # 5.0: options are inputs; anti-aliasing would blur the mask's edges
-        pick.inputs["Use Alpha"].default_value = pick.inputs["Anti-Alias"].default_value = False
-    else:
-        pick.use_alpha = pick.use_antialias_z = False
-    links.new(front.outputs[0], pick.inputs[0])
-    links.new(z.outputs["Image"], pick.inputs[1])
-    links.new(behind.outputs[0], pick.inputs[2])
-    links.new(depth, pick.inputs[3])
-    return pick.outputs[0]
+    span = _node(tree, "CompositorNodeImage", f"{tag} depths", x, y)
+    span.image = layer.range
+    split = _node(tree, "CompositorNodeSeparateColor", f"{tag} split", x + 200, y)
+    links.new(span.outputs["Image"], split.inputs[0])
+    behind = _math(tree, f"{tag} past d0", "SUBTRACT", x + 400, y)
+    links.new(depth, behind.inputs[0])
+    links.new(split.outputs["Red"], behind.inputs[1])
+    u = _math(tree, f"{tag} in slabs", "MULTIPLY", x + 600, y)
+    links.new(behind.outputs[0], u.inputs[0])
+    links.new(split.outputs["Green"], u.inputs[1])
+    out = image
+    for k in reversed(range(len(layer.slabs))):
+        row = y - 200 * (len(layer.slabs) - k)
+        slab = _node(tree, "CompositorNodeImage", f"{tag} slab {k}", x, row)
+        slab.image = layer.slabs[k]
+        part = _math(tree, f"{tag} slab {k} in front", "SUBTRACT", x + 600, row, clamp=True)
+        links.new(u.outputs[0], part.inputs[0])
+        part.inputs[1].default_value = float(k)
+        over = _node(tree, "CompositorNodeAlphaOver", f"{tag} slab {k} over", x + 800, row)
+        factor, background, foreground = _over_inputs(over)
+        links.new(part.outputs[0], factor)
+        links.new(out, background)
+        links.new(slab.outputs["Image"], foreground)
+        out = over.outputs[0]
+    return out
 
 
 def _render_layers(tree, scene, view_layer: str):

@@ -52,6 +52,10 @@ from .renderer_cache import asset_renderer, clear_purpose
 from .selection import NEURAL, Placement, placements, wanted
 
 MAIN_THREAD_WAIT_S = 60.0
+SLABS = 8
+"""Slabs of view depth a frame's volumes are marched in (compositing.py lays each over the scene
+as far as it is in front of the surface): the error at a surface inside a volume is at most the
+part of one slab, linearly interpolated."""
 
 _saved: dict[str, compositing.Saved] = {}
 _layers: dict[str, dict[str, compositing.Layer]] = {}
@@ -105,47 +109,67 @@ def _frame_camera(scene, depsgraph):
     return camera, (w, h, rect, crop), window_camera(camera, w, h, rect)
 
 
-def _far(clip_end: float) -> float:
-    """The depth of "nothing here": far away, yet in front of the background (Cycles writes 1e10
-    there, EEVEE the clip end)."""
-    return 0.999 * clip_end
-
-
-def _write(layer: compositing.Layer, rgba: np.ndarray, depth: np.ndarray) -> None:
-    """Pixels into the layer's two Images (rows top-down as the renderer gives them)."""
-    z = np.repeat(depth[..., None], 4, axis=2)
-    z[..., 3] = 1.0
-    for image, px in ((layer.rgba, rgba), (layer.depth, z)):
+def _write(layer: compositing.Layer, slabs: list[np.ndarray], depth_range: tuple[float, float]) -> None:
+    """The frame's slabs (rows top-down as the renderer gives them) and the depths they span
+    (equal slabs from near to far) into the layer's Images."""
+    for image, px in zip(layer.slabs, slabs):
         image.pixels.foreach_set(np.ascontiguousarray(px[::-1], dtype=np.float32).ravel())
         image.update()
+    width, height = layer.range.size
+    d0, d1 = depth_range
+    thickness = (d1 - d0) / len(layer.slabs)
+    values = np.array([d0, 1.0 / thickness if thickness > 0 else 0.0, 0.0, 1.0], np.float32)
+    layer.range.pixels.foreach_set(np.tile(values, width * height))
+    layer.range.update()
 
 
-def merge(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+def merge(parts: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     """Several premultiplied renders (rgba, depth; +inf where a ray never reached the depth
     threshold) as one: per pixel front to back by depth, each laid under the nearer ones."""
     rgba = np.stack([p[0] for p in parts]).astype(np.float32)
-    depth = np.stack([p[1] for p in parts]).astype(np.float32)
     if len(parts) > 1:
+        depth = np.stack([p[1] for p in parts]).astype(np.float32)
         order = np.argsort(depth, axis=0, kind="stable")
         rgba = np.take_along_axis(rgba, order[..., None], axis=0)
     out = np.zeros_like(rgba[0])
     for layer in rgba:
         out += (1.0 - out[..., 3:]) * layer
-    return out, depth.min(axis=0)
+    return out
 
 
-def _frame_pixels(parts, window, clip_end: float) -> tuple[np.ndarray, np.ndarray]:
-    """(rgba, depth) the size of the render result (the full frame with the border's part filled
-    in, or the border alone when cropped) from the merged renders of the border's part."""
+def depth_range(camera: Camera, boxes: list[np.ndarray]) -> tuple[float, float]:
+    """The view depths the boxes (normalised box -> world) span in front of the camera."""
+    corners = np.array([[x, y, z, 1.0] for x in (0, 1) for y in (0, 1) for z in (0, 1)])
+    depths = np.concatenate([camera.view_depth((corners @ box.T)[:, :3]) for box in boxes])
+    near = _near(camera)
+    return max(float(depths.min()), near), max(float(depths.max()), near)
+
+
+def _near(camera: Camera) -> float:
+    """The camera's own near plane (its clip start)."""
+    o, _d, _t = camera.rays(np.array([0]), np.array([0]))
+    return float(camera.view_depth(o)[0])
+
+
+def slab_bounds(near: float, far: float, count: int = SLABS) -> list[tuple[float, float]]:
+    """`count` equal slabs of view depth from near to far."""
+    edges = np.linspace(near, far, count + 1)
+    return [(float(a), float(b)) for a, b in zip(edges[:-1], edges[1:])]
+
+
+def _frame_pixels(slabs: list[np.ndarray], window) -> list[np.ndarray]:
+    """Each slab the size of the render result (the full frame with the border's part filled
+    in, or the border alone when cropped) from its render of the border's part."""
     w, h, (x0, y0, x1, y1), crop = window
-    size = (y1 - y0, x1 - x0) if crop else (h, w)
-    rgba, depth = np.zeros((*size, 4), np.float32), np.full(size, _far(clip_end), np.float32)
-    if parts:
-        part_rgba, part_depth = merge(parts)
-        part_depth = np.where(np.isfinite(part_depth), part_depth, _far(clip_end))
-        rows, cols = (slice(None), slice(None)) if crop else (slice(h - y1, h - y0), slice(x0, x1))
-        rgba[rows, cols], depth[rows, cols] = part_rgba, part_depth
-    return rgba, depth
+    out = []
+    for part in slabs:
+        if crop:
+            out.append(part)
+            continue
+        full = np.zeros((h, w, 4), np.float32)
+        full[h - y1:h - y0, x0:x1] = part
+        out.append(full)
+    return out
 
 
 def _on_main_thread(fn):
@@ -190,8 +214,9 @@ def prepare(scene) -> int:
     for vl in scene.view_layers:
         if vl.use:
             name = compositing.PREFIX + vl.name
-            layers[vl.name] = compositing.Layer(vl.name, store_image(blank, name, pack=False),
-                                                store_image(blank, name + " depth", pack=False, data=True))
+            slabs = [store_image(blank, f"{name} slab {k}", pack=False) for k in range(SLABS)]
+            layers[vl.name] = compositing.Layer(vl.name, slabs, store_image(blank, f"{name} depths", pack=False,
+                                                                            data=True))
     _layers[scene.name] = layers
     _saved[scene.name] = compositing.set_up(scene, layers)
     return len(layers)
@@ -208,7 +233,7 @@ def render_layer(scene, depsgraph) -> tuple[int, list[str]]:
     def capture():
         found = placements(depsgraph, lambda o: wanted(o, NEURAL))
         if not found or scene.camera is None:
-            return [], render_window(scene), scene.camera.data.clip_end if scene.camera else 1000.0
+            return [], render_window(scene)
         _camera, window, part = _frame_camera(scene, depsgraph)
         shots = []
         for placement in found:
@@ -217,20 +242,36 @@ def render_layer(scene, depsgraph) -> tuple[int, list[str]]:
             except Exception as e:  # noqa: BLE001 - this placement fails alone, and is reported
                 failures.append(f"neural volume {placement.label!r} ({_where(placement.obj)}) not rendered: "
                                 f"{e if isinstance(e, NeuvolError) else f'{type(e).__name__}: {e}'}")
-        return shots, window, scene.camera.data.clip_end
+        return shots, window
 
-    shots, window, clip_end = _on_main_thread(capture)
-    parts = []
-    for shot in shots:
-        march = lambda s=shot: s.renderer.render(s.camera, s.tf, s.settings, s.box, s.time)  # noqa: E731
-        try:
-            result = _on_main_thread(march) if shot.renderer.main_thread else march()
-        except Exception as e:  # noqa: BLE001 - as above
-            failures.append(f"neural volume {shot.label!r} not rendered: {type(e).__name__}: {e}")
-            continue
-        parts.append((result.rgba, result.depth))
-    _on_main_thread(lambda: _write(layer, *_frame_pixels(parts, window, clip_end)))
-    return len(parts), failures
+    shots, window = _on_main_thread(capture)
+    w, h, (x0, y0, x1, y1), crop = window
+    empty = np.zeros((y1 - y0, x1 - x0, 4), np.float32)
+    slabs, span = [empty] * SLABS, (0.0, 0.0)
+    if shots:
+        camera = shots[0].camera
+        span = depth_range(camera, [s.box for s in shots])
+        bounds = slab_bounds(*span)
+        parts: list[list] = [[] for _ in bounds]
+        rendered = 0
+        for shot in shots:
+            own = depth_range(camera, [shot.box])
+            try:
+                for k, (near, far) in enumerate(bounds):
+                    if far <= own[0] or near >= own[1]:
+                        continue  # the slab misses this box
+                    march = lambda s=shot, c=camera.depth_slab(near, far): s.renderer.render(  # noqa: E731
+                        c, s.tf, s.settings, s.box, s.time)
+                    result = _on_main_thread(march) if shot.renderer.main_thread else march()
+                    parts[k].append((result.rgba, result.depth))
+                rendered += 1
+            except Exception as e:  # noqa: BLE001 - as above
+                failures.append(f"neural volume {shot.label!r} not rendered: {type(e).__name__}: {e}")
+        slabs = [merge(p) if p else empty for p in parts]
+    else:
+        rendered = 0
+    _on_main_thread(lambda: _write(layer, _frame_pixels(slabs, window), span))
+    return rendered, failures
 
 
 def finish(scene) -> None:

@@ -113,6 +113,28 @@ class Camera:
     def orthographic(self) -> bool:
         return self.projection_matrix[3, 3] == 1.0 and self.projection_matrix[3, 2] == 0.0
 
+    def depth_slab(self, near: float, far: float) -> "Camera":
+        """The same view with its near and far planes at view depths `near` < `far`. Rays start
+        on the near plane and end on the far one (`rays`), so a march with this camera covers just
+        that slab of depth: how the final render lays a volume around the scene's surfaces
+        (addon/render/final.py). The rows that place pixels (0, 1) are kept, so a window or a
+        lens shift stays."""
+        if not 0 <= near < far:
+            raise NeuvolError(f"a depth slab needs 0 <= near < far, got {near}, {far}")
+        p = self.projection_matrix.copy()
+        if self.orthographic:
+            p[2, 2], p[2, 3] = -2.0 / (far - near), -(far + near) / (far - near)
+        else:
+            if near <= 0:
+                raise NeuvolError("a perspective camera's depth slab needs near > 0")
+            p[2, 2], p[2, 3] = -(far + near) / (far - near), -2.0 * far * near / (far - near)
+        return Camera(self.view_matrix, p, self.width, self.height)
+
+    def view_depth(self, points: np.ndarray) -> np.ndarray:
+        """View depth (distance along the view axis, positive in front) of world points (..., 3)."""
+        row = self.view_matrix[2]
+        return -(np.asarray(points, dtype=np.float64) @ row[:3] + row[3])
+
     def resized(self, width: int, height: int) -> "Camera":
         """Same matrices, other pixel count (for the low-resolution preview pass)."""
         return Camera(self.view_matrix, self.projection_matrix, width, height)

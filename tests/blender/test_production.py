@@ -277,3 +277,47 @@ def test_a_viewport_frame_is_decoded_in_the_background(blank, fuel_asset):
     assert jobs.job_of(obj, "Decoding") is None
     path = native.show_frame(scene, obj, wait=False)
     assert path is not None and bpy.path.abspath(obj.neuvol.decoded.data.filepath) == str(path)
+
+
+def test_a_surface_inside_the_volume_hides_only_what_is_behind_it(blank, fuel_asset, tmp_path):
+    """An opaque plane through the middle of the volume (the right half of the frame): there the
+    front half of the volume lies over the plane and the back half is hidden, as the core renderer
+    marching only up to the plane's depth and laying that over it; on the left the whole volume."""
+    from support.blender import core_module, emitter
+
+    obj, scene = fuel_in_front_of_a_camera(blank, fuel_asset)
+    obj.neuvol.density_scale = 1.0  # thin enough for the back half to count
+    alone = render_still(scene, tmp_path / "alone.exr")
+    target, cam = obj.matrix_world.translation, scene.camera
+    plane_depth = target.y - cam.location.y  # the camera looks along +y at the box's centre
+    colour = (0.9, 0.6, 0.1)
+    big = 50.0 * max(obj.scale)
+    emitter("Plane", [(target.x, target.y, -big), (big, target.y, -big), (big, target.y, big),
+                      (target.x, target.y, big)], colour)
+    got = render_still(scene, tmp_path / "inside.exr")
+
+    inputs = addon_module("render.inputs")
+    camera = inputs.scene_camera(scene, blank.evaluated_depsgraph_get())
+    asset = addon_module("scene.storage").load_object_asset(obj)
+    near = camera.view_depth(camera.rays(np.array([0]), np.array([0]))[0])[0]
+    clipped = core_module("render.cpu_renderer").render(
+        core_module("evaluation.evaluator").AssetField(asset), camera.depth_slab(near, plane_depth),
+        inputs.transfer_function(obj), inputs.composite_settings(obj),
+        addon_module("scene.placement").box_to_world(np.array(obj.matrix_world))).rgba
+    width = got.shape[1]
+    left, right = slice(0, width // 2 - 1), slice(width // 2 + 1, width)
+    plane = np.array([*colour, 1.0], np.float32)
+    want = clipped[:, right] + (1.0 - clipped[:, right, 3:]) * plane
+    error = np.abs(got[:, right] - want)
+    print(f"inside-surface error: mean {error.mean():.4f}, 99th percentile {np.percentile(error, 99):.4f}, "
+          f"max {error.max():.4f}")
+    # Within the slab the plane cuts, the volume's part in front is interpolated linearly.
+    assert error.mean() < 0.005 and np.percentile(error, 99) < 0.03 and error.max() < 0.15
+    np.testing.assert_allclose(got[:, left], alone[:, left], atol=3e-3)
+    # Where the volume is, neither of the old answers: all of it in front of the plane, or all behind.
+    covered = alone[:, right, 3] > 0.05
+    assert covered.sum() > 50
+    in_front = alone[:, right] + (1.0 - alone[:, right, 3:]) * plane
+    ours, old_front, old_behind = (float(np.abs(x - want)[covered].mean()) for x in (got[:, right], in_front, plane))
+    print(f"covered pixels' mean error: slabs {ours:.4f}, all in front {old_front:.4f}, all behind {old_behind:.4f}")
+    assert old_front > 4 * ours and old_behind > 4 * ours
