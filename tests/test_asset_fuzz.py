@@ -279,15 +279,17 @@ def _run(assets, n):
 
 
 def test_mutated_assets_load_or_fail_with_one_line(assets):
-    """4,000 mutated real assets: the default suite's share (about 12 s on 2 cores; CI's whole
-    run is near its 20 minutes); -m slow runs 100,000."""
+    """4,000 mutated real assets: the default suite's share (about 12 s on 2 cores); -m slow runs
+    40,000."""
     _run(assets, 4_000)
 
 
 @pytest.mark.slow
-def test_mutated_assets_load_or_fail_with_one_line_100k(assets):
-    """The same property over 100,000 cases (about 5 minutes on 2 cores)."""
-    _run(assets, 100_000)
+def test_mutated_assets_load_or_fail_with_one_line_40k(assets):
+    """The same property over 40,000 cases: about 2 minutes on 2 idle cores, 7 on a loaded
+    machine. (100,000 took 18 minutes of CI's 90 on a loaded machine, with the whole variant
+    compile another 21: CI's full run must fit however busy its machine is.)"""
+    _run(assets, 40_000)
 
 
 def test_every_truncation_through_the_file(assets, tmp_path):

@@ -4,7 +4,7 @@
 #
 # By default the fast suite in bpy 5.0 (pyproject's `-m 'not slow'`: about ten minutes on 2 cores).
 # In CI (CI=true) the full run: the slow tests too (the release zip installed in bpy 4.2, 4.5 and
-# 5.0, the emulator's whole kernel matrix, the 100k-asset fuzz, the long trainings), and
+# 5.0, the emulator's whole kernel matrix, the 40k-asset fuzz, the long trainings), and
 # tests/blender again in bpy 4.2 and 4.5 (tools/release_envs.py). NEUVOL_BLENDERS=4.2,4.5 (or all)
 # runs the older Blenders locally; pytest arguments pass through (`-m slow`, a test path, ...).
 set -euo pipefail
