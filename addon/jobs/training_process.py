@@ -68,6 +68,21 @@ def format_seconds(seconds: float) -> str:
     return f"{minutes} min {secs:02d} s"
 
 
+CHILD_ENVIRONMENT = ("PATH", "HOME", "USER", "USERNAME", "LOGNAME", "LANG", "LANGUAGE", "TZ", "TMPDIR", "TMP",
+                     "TEMP", "SYSTEMROOT", "SYSTEMDRIVE", "WINDIR", "COMSPEC", "PATHEXT", "APPDATA", "LOCALAPPDATA",
+                     "USERPROFILE", "PROGRAMDATA", "PROGRAMFILES", "LD_LIBRARY_PATH", "DYLD_LIBRARY_PATH",
+                     "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_CACHE_DIR", "NUMBA_NUM_THREADS")
+CHILD_PREFIXES = ("LC_", "XDG_", "CUDA_", "NVIDIA_", "NEUVOL_")
+
+
+def child_environment(environ: dict[str, str]) -> dict[str, str]:
+    """What the training child gets of Blender's environment: the OS's own variables, locale,
+    caches, threads and GPU selection, and nothing else. Not Blender's PYTHONHOME/PYTHONPATH (which
+    would point the Training Python at Blender's own standard library), nor BLENDER_* or whatever
+    else Blender or an add-on set for itself."""
+    return {k: v for k, v in environ.items() if k in CHILD_ENVIRONMENT or k.startswith(CHILD_PREFIXES)}
+
+
 @dataclass
 class TrainingJob:
     """One training process and what it has reported so far.

@@ -24,7 +24,7 @@ from ...core.util.choices import items
 from .. import jobs
 from ..jobs import training_python
 from ..jobs.training_input import TrainingInput, training_input
-from ..jobs.training_process import SNAPSHOT_EVERY_S, TrainingJob, cli_command, format_seconds
+from ..jobs.training_process import SNAPSHOT_EVERY_S, TrainingJob, child_environment, cli_command, format_seconds
 from ..package import ROOT_DIR, ROOT_PACKAGE, cache_dir, preferences
 from ..reporting import reports_errors
 from ..scene.objects import active_neural_object, is_neural, not_editable, show_original
@@ -84,7 +84,7 @@ def training_job(obj, settings: CompressSettings) -> jobs.Job:
         source.write_handover(should_stop)
 
     Path(output).parent.mkdir(parents=True, exist_ok=True)
-    work = TrainingJob(cli_command(python, ROOT_DIR, args, ROOT_PACKAGE, handed), env=dict(os.environ),
+    work = TrainingJob(cli_command(python, ROOT_DIR, args, ROOT_PACKAGE, handed), env=child_environment(dict(os.environ)),
                        prepare=prepare, cleanup=lambda: shutil.rmtree(folder, ignore_errors=True))
     return track(obj, work)
 

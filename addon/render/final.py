@@ -12,8 +12,8 @@ render's own depsgraph is evaluated at the frame (in render mode) and `frame_cha
 with it, the engine renders that layer; then the compositor runs and render_post follows. At each
 view layer's `frame_change_post` this module takes the neural placements that depsgraph shows
 (instances included: addon/render/selection.py), marches them with the evaluated camera and
-object matrices, merges them into the layer's two Images, and the compositor reads them after the
-last layer. So nothing is evaluated twice (no `frame_set`: the artist's own frame handlers fire as
+object matrices in SLABS slabs of view depth, merges the placements per slab into the layer's
+Images, and the compositor lays the slabs over the scene after the last layer (compositing.py). So nothing is evaluated twice (no `frame_set`: the artist's own frame handlers fire as
 often as without the extension), and camera and object motion, Frame Offset and marker camera
 switches are Blender's own evaluation of the frame.
 

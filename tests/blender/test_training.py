@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 
 from support.blender import fake_training_command
-from neuvol.addon.jobs.training_process import TrainingJob, cli_command, format_phase, format_progress
+from neuvol.addon.jobs.training_process import (TrainingJob, child_environment, cli_command, format_phase,
+                                                format_progress)
 from neuvol.addon.jobs.worker import JobError
 from neuvol.core.train.events import Phase, Progress
 
@@ -152,3 +153,15 @@ def test_a_program_that_cannot_start_is_an_error_not_a_hang(tmp_path):
     job = TrainingJob([str(tmp_path / "no-such-python")], prepare=lambda should_stop: None).start()
     with pytest.raises(JobError, match="cannot start .*no-such-python"):
         job.wait(interval=0.01)
+
+
+def test_the_training_child_gets_a_minimal_environment():
+    """Blender's PYTHONHOME/PYTHONPATH would point the Training Python at Blender's own standard
+    library; BLENDER_* and an add-on's own variables are none of the child's business. (The real
+    trainings in test_pipeline.py run with exactly this environment.)"""
+    env = child_environment({
+        "PATH": "/bin", "HOME": "/home/artist", "PYTHONPATH": "/blender/4.2/python/lib", "PYTHONHOME": "/blender",
+        "BLENDER_USER_RESOURCES": "/tmp/x", "CUDA_VISIBLE_DEVICES": "1", "LC_ALL": "C.UTF-8",
+        "NEUVOL_CACHE_DIR": "/cache", "NUMBA_CACHE_DIR": "/numba", "SOME_ADDON_TOKEN": "secret"})
+    assert env == {"PATH": "/bin", "HOME": "/home/artist", "CUDA_VISIBLE_DEVICES": "1", "LC_ALL": "C.UTF-8",
+                   "NEUVOL_CACHE_DIR": "/cache", "NUMBA_CACHE_DIR": "/numba"}
