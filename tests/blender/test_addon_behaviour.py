@@ -206,7 +206,10 @@ def test_a_reopened_file_keeps_its_render_image_and_renders_the_volume(blank, fu
     scene.render.filepath = str(tmp_path / "f12.exr")
     assert bpy.ops.render.render(write_still=True) == {"FINISHED"}
     got, _ = load_exr(tmp_path / "f12.exr")
-    np.testing.assert_allclose(got, before.reshape(30, 40, 4)[::-1], atol=1e-4)
+    # F12 marches in slabs of depth (to lay the volume around scene surfaces), each starting its
+    # samples at its own near plane: the same volume, sampled a little differently.
+    from neuvol.core.render.image_metrics import psnr
+    assert psnr(before.reshape(30, 40, 4)[::-1], got) >= 35.0
 
 
 def test_save_as_and_save_copy_keep_the_files_found(blank, fuel_asset, tmp_path):
