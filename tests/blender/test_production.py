@@ -196,8 +196,8 @@ def test_a_farm_pack_holds_what_the_render_needs(blank, tmp_path):
     needs nothing, and the source cache of the original that no longer renders is not shipped."""
     require_openvdb()
     require_module("torch")
-    bat = shutil.which("bat", path=str(Path(sys.executable).parent))
-    assert bat, "blender-asset-tracer is in requirements.txt"
+    require_module("blender_asset_tracer")  # in requirements.txt
+    bat = [sys.executable, "-c", "import sys; from blender_asset_tracer.cli import cli_main; sys.exit(cli_main())"]
     assert bpy.ops.neuvol.import_volume(filepath=str(data_file("fuel_64x33x32_uint8.raw"))) == {"FINISHED"}
     obj = blank.active_object
     blend = tmp_path / "shot.blend"
@@ -209,7 +209,7 @@ def test_a_farm_pack_holds_what_the_render_needs(blank, tmp_path):
         """The files `bat pack` ships for the saved .blend, besides the .blend and its pack-info."""
         bpy.ops.wm.save_mainfile()
         target = tmp_path / f"pack_{tag}"
-        run = subprocess.run([bat, "pack", str(blend), str(target)], capture_output=True, text=True, timeout=120)
+        run = subprocess.run([*bat, "pack", str(blend), str(target)], capture_output=True, text=True, timeout=120)
         assert run.returncode == 0, run.stderr[-2000:]
         return sorted(str(p.relative_to(target)) for p in target.rglob("*")
                       if p.is_file() and p.name not in ("shot.blend", "pack-info.txt"))
