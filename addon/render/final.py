@@ -103,10 +103,10 @@ class Shot:
 
 
 def _frame_camera(scene, depsgraph):
-    """The scene camera at this frame, the full frame's size and the part Blender renders."""
+    """The full frame's size and the part Blender renders, and the camera of that part at this frame."""
     camera = scene_camera(scene, depsgraph)
     w, h, rect, crop = render_window(scene)
-    return camera, (w, h, rect, crop), window_camera(camera, w, h, rect)
+    return (w, h, rect, crop), window_camera(camera, w, h, rect)
 
 
 def _write(layer: compositing.Layer, slabs: list[np.ndarray], depth_range: tuple[float, float]) -> None:
@@ -141,14 +141,8 @@ def depth_range(camera: Camera, boxes: list[np.ndarray]) -> tuple[float, float]:
     """The view depths the boxes (normalised box -> world) span in front of the camera."""
     corners = np.array([[x, y, z, 1.0] for x in (0, 1) for y in (0, 1) for z in (0, 1)])
     depths = np.concatenate([camera.view_depth((corners @ box.T)[:, :3]) for box in boxes])
-    near = _near(camera)
+    near = camera.near_depth()
     return max(float(depths.min()), near), max(float(depths.max()), near)
-
-
-def _near(camera: Camera) -> float:
-    """The camera's own near plane (its clip start)."""
-    o, _d, _t = camera.rays(np.array([0]), np.array([0]))
-    return float(camera.view_depth(o)[0])
 
 
 def slab_bounds(near: float, far: float, count: int = SLABS) -> list[tuple[float, float]]:
@@ -234,7 +228,7 @@ def render_layer(scene, depsgraph) -> tuple[int, list[str]]:
         found = placements(depsgraph, lambda o: wanted(o, NEURAL))
         if not found or scene.camera is None:
             return [], render_window(scene)
-        _camera, window, part = _frame_camera(scene, depsgraph)
+        window, part = _frame_camera(scene, depsgraph)
         shots = []
         for placement in found:
             try:
@@ -245,7 +239,7 @@ def render_layer(scene, depsgraph) -> tuple[int, list[str]]:
         return shots, window
 
     shots, window = _on_main_thread(capture)
-    w, h, (x0, y0, x1, y1), crop = window
+    _w, _h, (x0, y0, x1, y1), _crop = window
     empty = np.zeros((y1 - y0, x1 - x0, 4), np.float32)
     slabs, span = [empty] * SLABS, (0.0, 0.0)
     if shots:

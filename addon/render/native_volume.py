@@ -234,10 +234,7 @@ def _decode_job(scene, obj, asset, time, dims, path: Path) -> jobs.Job:
 
     def finish(job, current) -> str:
         if current is not None and path.is_file():
-            show_file(current, str(path), asset.dims)
-            if current.neuvol.decoded.data.is_sequence:
-                current.neuvol.decoded.data.is_sequence = False
-            trim(path.parent, limit, {path}, _written)
+            _show_decoded(current, path, asset, limit)
         return f"{job.label}: native volume frame decoded into {path.name}"
 
     return jobs.Job("Decoding", obj.name, WorkerJob(work), finish=finish, object_uid=obj.session_uid)
@@ -265,11 +262,16 @@ def show_frame(scene, obj, wait: bool = True) -> Path | None:
         finally:
             sampler.close()
         _written.add(path)
+    _show_decoded(obj, path, asset, scene.neuvol.native_cache_mb * 2**20)
+    return path
+
+
+def _show_decoded(obj, path: Path, asset, limit_bytes: int) -> None:
+    """The object's decoded object shows this one frame's file; the cache stays under its bound."""
     show_file(obj, str(path), asset.dims)
     if obj.neuvol.decoded.data.is_sequence:
         obj.neuvol.decoded.data.is_sequence = False
-    trim(path.parent, scene.neuvol.native_cache_mb * 2**20, {path}, _written)
-    return path
+    trim(path.parent, limit_bytes, {path}, _written)
 
 
 def show_frames(scene, render: bool) -> int:

@@ -130,10 +130,10 @@ class Camera:
             p[2, 2], p[2, 3] = -(far + near) / (far - near), -2.0 * far * near / (far - near)
         return Camera(self.view_matrix, p, self.width, self.height)
 
-    def view_depth(self, points: np.ndarray) -> np.ndarray:
-        """View depth (distance along the view axis, positive in front) of world points (..., 3)."""
-        row = self.view_matrix[2]
-        return -(np.asarray(points, dtype=np.float64) @ row[:3] + row[3])
+    def near_depth(self) -> float:
+        """The view depth of the near plane (the camera's clip start), where rays begin."""
+        origin, _direction, _t_max = self.rays(np.array([0]), np.array([0]))
+        return float(self.view_depth(origin)[0])
 
     def resized(self, width: int, height: int) -> "Camera":
         """Same matrices, other pixel count (for the low-resolution preview pass)."""

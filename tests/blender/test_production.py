@@ -299,9 +299,8 @@ def test_a_surface_inside_the_volume_hides_only_what_is_behind_it(blank, fuel_as
     inputs = addon_module("render.inputs")
     camera = inputs.scene_camera(scene, blank.evaluated_depsgraph_get())
     asset = addon_module("scene.storage").load_object_asset(obj)
-    near = camera.view_depth(camera.rays(np.array([0]), np.array([0]))[0])[0]
     clipped = core_module("render.cpu_renderer").render(
-        core_module("evaluation.evaluator").AssetField(asset), camera.depth_slab(near, plane_depth),
+        core_module("evaluation.evaluator").AssetField(asset), camera.depth_slab(camera.near_depth(), plane_depth),
         inputs.transfer_function(obj), inputs.composite_settings(obj),
         addon_module("scene.placement").box_to_world(np.array(obj.matrix_world))).rgba
     width = got.shape[1]

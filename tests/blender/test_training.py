@@ -74,17 +74,22 @@ def test_a_crash_without_done_is_an_error_with_its_status():
         job.wait(interval=0.01)
 
 
+def fake_package(root: Path, module: str, source: str) -> Path:
+    """A package at `root` with `core/<module>.py` holding `source`: what the bootstrap starts."""
+    (root / "core").mkdir(parents=True)
+    (root / "__init__.py").write_text("")
+    (root / "core" / "__init__.py").write_text("")
+    (root / "core" / f"{module}.py").write_text(source)
+    return root
+
+
 @pytest.mark.parametrize("package", ["neuvol", "bl_ext.user_default.neuvol"])
 def test_bootstrap_binds_the_package_name_to_any_directory(tmp_path, package):
     """Inside Blender the package is bl_ext.<repo>.neuvol in a folder maybe not named neuvol; the
     subprocess must use the same name (numba's kernel cache refers to it)."""
-    root = tmp_path / "not_named_neuvol"
-    (root / "core").mkdir(parents=True)
-    (root / "__init__.py").write_text("")
-    (root / "core" / "__init__.py").write_text("")
-    (root / "core" / "cli.py").write_text(
-        "import json, sys\nfrom . import __name__ as pkg\n"
-        "print(json.dumps({'event': 'done', 'package': pkg, 'file': __file__, 'argv': sys.argv[1:]}))\n")
+    root = fake_package(tmp_path / "not_named_neuvol", "cli",
+                        "import json, sys\nfrom . import __name__ as pkg\n"
+                        "print(json.dumps({'event': 'done', 'package': pkg, 'file': __file__, 'argv': sys.argv[1:]}))\n")
     out = subprocess.run(cli_command(sys.executable, root, ["compress", "x.raw"], package), capture_output=True,
                          text=True, check=True).stdout
     event = json.loads(out)
@@ -119,13 +124,10 @@ def test_the_bootstraps_neighbours_never_shadow_a_module(tmp_path):
     (addon/jobs/worker.py, addon/jobs/training_python.py, ...) must not become top-level modules there."""
     from neuvol.addon.jobs.training_process import BOOTSTRAP, module_command
 
-    root = tmp_path / "pkg"
-    (root / "core").mkdir(parents=True)
-    (root / "__init__.py").write_text("")
-    (root / "core" / "__init__.py").write_text("")
-    (root / "core" / "probe.py").write_text(
-        "import importlib.util, json, sys\n"
-        "print(json.dumps({'worker': importlib.util.find_spec('worker') is not None, 'path': sys.path}))\n")
+    root = fake_package(tmp_path / "pkg", "probe",
+                        "import importlib.util, json, sys\n"
+                        "print(json.dumps({'worker': importlib.util.find_spec('worker') is not None, "
+                        "'path': sys.path}))\n")
     assert (BOOTSTRAP.parent / "worker.py").is_file()
     out = subprocess.run(module_command(sys.executable, root, "core.probe", []), capture_output=True, text=True,
                          check=True).stdout
