@@ -279,9 +279,9 @@ def _run(assets, n):
 
 
 def test_mutated_assets_load_or_fail_with_one_line(assets):
-    """4,000 mutated real assets: the default suite's share (about 12 s on 2 cores); -m slow runs
+    """2,000 mutated real assets: the default suite's share (about 15 s on 2 cores); -m slow runs
     40,000."""
-    _run(assets, 4_000)
+    _run(assets, 2_000)
 
 
 @pytest.mark.slow

@@ -178,7 +178,9 @@ def test_damaged_asset_is_a_user_error(fuel_asset, tmp_path, capsys):
     assert not (tmp_path / "x.raw").exists()
 
 
-@pytest.mark.parametrize("how, times", [("sigint", 1), ("sigint", 4), ("stdin", 4)],
+@pytest.mark.parametrize("how, times", [pytest.param("sigint", 1, marks=pytest.mark.slow),  # 8 s each: the
+                                        pytest.param("sigint", 4, marks=pytest.mark.slow),  # default run keeps
+                                        ("stdin", 4)],  # what Blender's Cancel sends
                          ids=["ctrl-c", "ctrl-c-repeated", "stop-line-repeated"])
 def test_interrupt_keeps_the_best_model_and_reports_done(tmp_path, shared_data, how, times):
     """What the Blender add-on relies on: JSON lines, then a stop request (Ctrl-C, or a `stop`

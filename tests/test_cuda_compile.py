@@ -54,6 +54,18 @@ def _assert_clean(results):
         assert 0 < r.kernel.registers <= 255
 
 
+def _quick() -> list[cb.KernelVariant]:
+    """The default run's share (the wide networks take minutes): a render variant with adjoint
+    gradients and DVR, and a sampling one."""
+    return [cb.fitted(cb.KernelVariant("render", 32, 3, 16, "snakealt", "adjoint", "dvr")),
+            cb.fitted(cb.KernelVariant("sample", 32, 3, 16, "snakealt", "adjoint"))]
+
+
+def test_a_render_and_a_sample_variant_compile_clean():
+    _assert_clean(run_check(ARCHS, _quick()))
+
+
+@pytest.mark.slow  # a minute and more on 2 cores
 def test_representative_variants_compile_clean_for_sm80_and_sm90():
     _assert_clean(run_check(ARCHS, _representative()))
 
@@ -110,14 +122,14 @@ def test_cuda_status_gives_a_one_line_reason():
 
 
 def test_cli_cuda_check_json(capsys, monkeypatch):
-    monkeypatch.setattr(cb, "check_variants", _representative)
+    monkeypatch.setattr(cb, "check_variants", _quick)
     import neuvol.core.backends.cuda_check as cc
-    monkeypatch.setattr(cc, "check_variants", _representative)
+    monkeypatch.setattr(cc, "check_variants", _quick)
     parser = argparse.ArgumentParser()
     add_commands(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["cuda-check", "--arch", "sm_90", "--json"])
     assert args.func(args) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert doc["failed"] == 0 and doc["variants"] == len(_representative())
+    assert doc["failed"] == 0 and doc["variants"] == len(_quick())
     row = doc["results"][0]
     assert {"registers", "dynamic_smem", "spill_stores", "tensor_cores"} <= set(row)

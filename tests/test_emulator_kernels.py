@@ -148,7 +148,8 @@ def test_gradients_match_the_cpu(shared_data, device, method):
 
 
 @pytest.mark.parametrize("shape", [("snake", 32, 3), ("sine", 32, 3), ("relu", 32, 3), ("snakealt", 32, 4),
-                                   ("snakealt", 48, 6), ("snakealt", 128, 2)],
+                                   pytest.param(("snakealt", 48, 6), marks=pytest.mark.slow),  # 20 s each:
+                                   pytest.param(("snakealt", 128, 2), marks=pytest.mark.slow)],  # training
                          ids=lambda s: f"{s[0]}-{s[1]}x{s[2]}")
 def test_every_activation_and_shape_samples_like_the_cpu(shared_data, device, shape):
     activation, channels, layers = shape

@@ -3,6 +3,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from support.requirements import require_module
 
 from neuvol.core.volume.files import read_volume
@@ -10,6 +12,7 @@ from neuvol.core.volume.files import read_volume
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow  # a minute: trains, decodes and renders as a researcher would
 def test_python_api_example_compresses_decodes_and_renders(shared_data, tmp_path):
     require_module("torch")
     pattern = shared_data / "sequences/smoke_plume/vdb/smoke_####_64x96x64.vdb"

@@ -132,6 +132,7 @@ def test_same_batch_same_gradients_bit_for_bit():
         assert all(torch.equal(a, b) for a, b in zip(runs[0], other))
 
 
+@pytest.mark.slow  # two 20-epoch trainings; the steps themselves are compared by default
 def test_training_with_the_fused_step_matches_autograd(shared_data, monkeypatch):
     """Same seed, same schedule, same samples: the fused step's network is as good as
     autograd's (the two differ only in float rounding and Adam's summation order)."""
@@ -150,6 +151,7 @@ def test_training_with_the_fused_step_matches_autograd(shared_data, monkeypatch)
 
 
 
+@pytest.mark.slow  # two 20-epoch trainings
 def test_rate_training_is_the_same_with_either_step(shared_data, monkeypatch):
     """With the rate term the fused step reads the noisy (then rounded) table and autograd
     carries the gradient through it straight to the values: the same training either way."""

@@ -108,7 +108,8 @@ def test_rate_training_beats_plain_8bit_at_the_same_budget(shared_data):
     assert coding["method"] == "rate" and coding["bits_per_value"] <= 1.5 * 1.05
 
 
-@pytest.mark.parametrize("budget", [12000, 20000, 40000])
+@pytest.mark.parametrize("budget", [pytest.param(12000, marks=pytest.mark.slow), 20000,
+                                    pytest.param(40000, marks=pytest.mark.slow)])  # 10 s each
 def test_the_budget_is_never_exceeded(engine_crop, budget, monkeypatch):
     """Even when training overshoots its rate (forced here by steering to 40 % more bits than
     the budget leaves), the final fit widens the step until the file fits."""

@@ -103,6 +103,7 @@ def test_esc_cancels_only_over_the_status_bar_or_the_sidebar():
     assert not jobs.esc_cancels(areas, 300, 550)  # the timeline: Esc stops playback, not training
 
 
+@pytest.mark.slow  # a real training: the stand-in CLI covers the same plumbing by default
 def test_two_cancels_keep_the_best_model_with_the_real_cli(blank, tmp_path):
     require_module("torch")
     jobs = addon_module("jobs")

@@ -229,6 +229,7 @@ def test_sequence_training_arguments_and_progress(blank, smoke_dir, tmp_path):
         ops_compress.training_args(obj, out, settings, folder)
 
 
+@pytest.mark.slow  # a real sequence training then a decode: most of a minute
 def test_compress_then_decode_to_a_native_sequence_in_step(blank, smoke_dir, tmp_path):
     require_module("torch")
     from neuvol.core.volume.files import read_volume
