@@ -2,7 +2,7 @@
 # The test suite. Sets up .venv/ first, and the Mesa EGL libraries the headless Blender
 # GPU-drawing test needs (installed when run as root with apt, as in CI).
 #
-# By default the fast suite in bpy 5.0 (pyproject's `-m 'not slow'`: about ten minutes on 2 cores).
+# By default the fast suite in bpy 5.0 (pyproject's `-m 'not slow'`: 8 min 20 s on 2 idle cores).
 # In CI (CI=true) the full run: the slow tests too (the release zip installed in bpy 4.2, 4.5 and
 # 5.0, the emulator's whole kernel matrix, the 40k-asset fuzz, the long trainings), and
 # tests/blender again in bpy 4.2 and 4.5 (tools/release_envs.py). NEUVOL_BLENDERS=4.2,4.5 (or all)
