@@ -96,6 +96,7 @@ class TrainingJob:
     """
 
     command: list[str]
+    output: str = ""  # the asset file the process writes (its training snapshots go beside it)
     env: dict[str, str] | None = None
     prepare: Callable[[Callable[[], bool]], None] | None = None
     cleanup: Callable[[], None] | None = None

@@ -28,7 +28,8 @@ from ..jobs.training_process import SNAPSHOT_EVERY_S, TrainingJob, child_environ
 from ..package import ROOT_DIR, ROOT_PACKAGE, cache_dir, preferences
 from ..reporting import reports_errors
 from ..scene.objects import active_neural_object, is_neural, not_editable, show_original
-from ..scene.storage import EMBED_MAX_KB, asset_file, default_asset_path, forget_cached, has_asset, sync_embedding
+from ..scene.storage import (EMBED_MAX_KB, asset_file, default_asset_path, forget_cached, has_asset, retrain_path,
+                             set_path, sync_embedding)
 
 
 def object_settings(obj, ratio: float = 0.0, time_limit: float = 0.0, max_bytes: int = -1, epochs: int = 0,
@@ -64,11 +65,17 @@ def own_asset_path(obj) -> None:
         obj.neuvol.asset_path = default_asset_path(obj)
 
 
+def training_output(obj) -> Path:
+    """The file training `obj` writes: its own asset path, or beside it when a model is there
+    already (storage.retrain_path); the object points at it once the training has finished."""
+    own_asset_path(obj)
+    return retrain_path(asset_file(obj))
+
+
 def training_job(obj, settings: CompressSettings) -> jobs.Job:
     """The job that trains `obj`'s asset. Its work first checks the Training Python and writes the
     hand-over files (on a worker thread), then runs the CLI there."""
-    own_asset_path(obj)
-    output = str(asset_file(obj))
+    output = str(training_output(obj))
     folder = Path(tempfile.mkdtemp(prefix=f"{bpy.path.clean_name(obj.name)}-", dir=cache_dir("training")))
     try:
         source, args = training_args(obj, output, settings, folder)
@@ -84,8 +91,9 @@ def training_job(obj, settings: CompressSettings) -> jobs.Job:
         source.write_handover(should_stop)
 
     Path(output).parent.mkdir(parents=True, exist_ok=True)
-    work = TrainingJob(cli_command(python, ROOT_DIR, args, ROOT_PACKAGE, handed), env=child_environment(dict(os.environ)),
-                       prepare=prepare, cleanup=lambda: shutil.rmtree(folder, ignore_errors=True))
+    work = TrainingJob(cli_command(python, ROOT_DIR, args, ROOT_PACKAGE, handed), output=output,
+                       env=child_environment(dict(os.environ)), prepare=prepare,
+                       cleanup=lambda: shutil.rmtree(folder, ignore_errors=True))
     return track(obj, work)
 
 
@@ -97,13 +105,15 @@ def track(obj, work: TrainingJob) -> jobs.Job:
 
 
 def _trained(job: jobs.Job, obj, first_asset: bool) -> str:
-    """Record the result on the object (stats, embedded copy). After its first asset exactly one
-    of original and neural renders: the neural; the original is kept, excluded (Show Original
-    compares), and the asset is embedded when it is at most the Embed Assets Up To preference."""
+    """Record the result on the object (its asset path, stats, embedded copy: one undo step).
+    After its first asset exactly one of original and neural renders: the neural; the original is
+    kept, excluded (Show Original compares), and the asset is embedded when it is at most the
+    Embed Assets Up To preference."""
     done = job.work.result
     if obj is None:
         return f"training finished; the asset is saved in {done.output} (its object is gone)"
     s = obj.neuvol
+    set_path(obj, "asset_path", done.output)
     s.psnr_db, s.achieved_ratio, s.asset_bytes = done.psnr_db, done.ratio, done.asset_bytes
     s.original_bytes, s.train_seconds = float(done.original_bytes), done.train_seconds
     frames = f" over {done.frames} frames ({len(done.keyframes or [])} keyframes)" if done.frames else ""

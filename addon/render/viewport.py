@@ -37,7 +37,8 @@ from ..reporting import notice_once
 from ..scene.objects import is_neural
 from ..scene.placement import box_to_world
 from ..scene.scene_time import OFFSET_KEY, object_time
-from ..scene.storage import asset_file, asset_version, has_asset, load_object_asset
+from ..scene.storage import asset_version, has_asset, load_object_asset
+from . import display
 from .inputs import composite_settings, transfer_function, view_camera
 from .renderer_cache import asset_renderer
 from .selection import Placement, placements
@@ -57,8 +58,8 @@ _snapshots: dict[int, tuple[tuple, object]] = {}  # object session_uid -> (previ
 
 def training_snapshot(obj) -> Path | None:
     """The snapshot file (core/train/snapshots.py) of `obj`'s training in progress, when it has one."""
-    path = asset_file(obj) if job_of(obj, "Training") is not None else None
-    snap = snapshot_path(path) if path is not None else None
+    job = job_of(obj, "Training")
+    snap = snapshot_path(Path(job.work.output)) if job is not None and job.work.output else None
     return snap if snap is not None and snap.is_file() else None
 
 
@@ -224,6 +225,13 @@ def preview_shader():
         info.vertex_out(interface)
         info.sampler(0, "FLOAT_2D", "image")
         info.sampler(1, "FLOAT_2D", "window_depth")
+        info.sampler(2, "FLOAT_3D", "display_lut")
+        info.push_constant("FLOAT", "exposure_scale")
+        info.push_constant("FLOAT", "inverse_gamma")
+        info.push_constant("BOOL", "srgbTarget")  # Blender sets it at bind: the framebuffer stores sRGB
+        info.define("LUT_SIZE", str(display.SIZE))
+        info.define("LUT_LOG_MIN", repr(display.LOG_MIN))
+        info.define("LUT_LOG_MAX", repr(display.LOG_MAX))
         info.fragment_out(0, "VEC4", "color")
         if hasattr(info, "depth_write"):  # Metal and Vulkan need gl_FragDepth declared (4.5+)
             info.depth_write("ANY")
@@ -253,16 +261,21 @@ def _textures(rgba: np.ndarray, depth: np.ndarray, projection):
             gpu.types.GPUTexture((w, h), format="R32F", data=gpu.types.Buffer("FLOAT", z.size, z)))
 
 
-def draw_preview(rgba: np.ndarray, depth: np.ndarray, projection, textures=()) -> tuple:
-    """Draw a (h, w, 4) premultiplied image with its view depth over the whole framebuffer region,
-    depth-tested against what is drawn there (`projection`: the view's window matrix). Returns
-    the GPU textures, for reuse while the image and view are unchanged."""
+def draw_preview(rgba: np.ndarray, depth: np.ndarray, projection, colour: display.DisplaySettings, lut,
+                 textures=()) -> tuple:
+    """Draw a (h, w, 4) premultiplied scene-linear image with its view depth over the whole
+    framebuffer region, depth-tested against what is drawn there (`projection`: the view's window
+    matrix) and colour-managed by `colour` (its `lut`: display.lut). Returns the GPU textures, for
+    reuse while the image and view are unchanged."""
     textures = textures or _textures(rgba, depth, projection)
     shader = preview_shader()
     batch = batch_for_shader(shader, "TRI_STRIP", {"pos": ((-1, -1), (1, -1), (-1, 1), (1, 1))})
     shader.bind()
     shader.uniform_sampler("image", textures[0])
     shader.uniform_sampler("window_depth", textures[1])
+    shader.uniform_sampler("display_lut", lut)
+    shader.uniform_float("exposure_scale", 2.0 ** colour.exposure)
+    shader.uniform_float("inverse_gamma", 1.0 / max(colour.gamma, 1e-3))
     gpu.state.blend_set("ALPHA_PREMULT")
     gpu.state.depth_test_set("LESS_EQUAL")
     gpu.state.depth_mask_set(False)
@@ -283,6 +296,8 @@ def draw_callback() -> None:
     if region is None or region_3d is None or _shader_failed:
         return
     shown = placements(context.view_layer.depsgraph, lambda o: is_neural(o) and o.neuvol.show_overlay and has_preview(o))
+    colour = display.display_settings(context.scene, getattr(context.space_data, "shading", None))
+    lut = display.lut_for_drawing(colour) if shown else None
     for placement in shown:  # each object and each instance of it (collection, Geometry Nodes, particles)
         obj = placement.obj
         if _stopped.get(obj.session_uid) == preview_version(obj):
@@ -303,7 +318,8 @@ def draw_callback() -> None:
         _follow()
         if on_gpu:
             try:
-                draw_preview(None, None, region_3d.window_matrix, (preview.marched.rgba, preview.marched.window_depth))
+                draw_preview(None, None, region_3d.window_matrix, colour, lut,
+                             (preview.marched.rgba, preview.marched.window_depth))
             except Exception as err:  # noqa: BLE001 - as below
                 _shader_failed.append(str(err))
                 notice_once(f"viewport previews are off: the preview shader failed on this GPU ({err})")
@@ -314,7 +330,8 @@ def draw_callback() -> None:
         if preview.texture_of != preview.serial:
             preview.textures, preview.texture_of = (), preview.serial
         try:
-            preview.textures = draw_preview(preview.rgba, preview.depth, region_3d.window_matrix, preview.textures)
+            preview.textures = draw_preview(preview.rgba, preview.depth, region_3d.window_matrix, colour, lut,
+                                            preview.textures)
         except Exception as err:  # noqa: BLE001 - e.g. a GPU backend that rejects the shader
             _shader_failed.append(str(err))
             notice_once(f"viewport previews are off: the preview shader failed on this GPU ({err})")
@@ -371,3 +388,4 @@ def unregister() -> None:
     for preview in _previews.values():
         preview.cancel.set()
     _previews.clear()
+    display.unregister()

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import fnmatch
 import os
+import re
 import shutil
 import zlib
 from pathlib import Path
@@ -127,6 +128,19 @@ def default_asset_path(obj) -> str:
     if bpy.data.filepath:
         return "//" + name
     return str(cache_dir("assets") / name)
+
+
+def retrain_path(path: Path) -> Path:
+    """Where training the asset at `path` writes: `path` while no file is there, else the first free
+    NAME.N.nvol beside it (N = 2, 3, ...). A model is never trained over, so Ctrl+Z, which puts the
+    object's path and embedded copy back, finds the previous one, file and embedded copy alike."""
+    if not path.exists():
+        return path
+    stem = re.sub(r"\.\d+$", "", path.stem)
+    n = 2
+    while (candidate := path.with_name(f"{stem}.{n}{path.suffix}")).exists():
+        n += 1
+    return candidate
 
 
 # ------------------------------------------------------------------------------ the asset

@@ -3,7 +3,8 @@
 
 It lets the subprocess, progress and cancel plumbing be tested in milliseconds: one progress line
 per "epoch" (--epochs, default 5, of --delay seconds each), a `stop` line on stdin (or
-SIGINT/SIGTERM) stops early, and it always ends with `Done` after writing the output file. An input whose name contains "bad" fails like a user error.
+SIGINT/SIGTERM) stops early, and it always ends with `Done` after writing the output file
+("fake asset after N epochs"). An input whose name contains "bad" fails like a user error.
 With --snapshot-every and --snapshot-from ASSET it leaves a copy of that real asset as the
 training snapshot (NAME.training.nvol) after the first epoch and removes it at the end, as the
 real CLI does.
@@ -70,7 +71,7 @@ def main():
     for phase in ("evaluate", "save"):
         print(to_line(Phase(phase)), flush=True)
     with open(args.output, "wb") as f:
-        f.write(b"fake asset")
+        f.write(b"fake asset after %d epochs" % done_epochs)
     if snapshot and os.path.exists(snapshot):
         os.remove(snapshot)
     print(to_line(Done(args.output, args.input, psnr_db=20.0 + done_epochs, ratio=args.ratio or 0.0, asset_bytes=10,

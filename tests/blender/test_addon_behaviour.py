@@ -138,6 +138,35 @@ def test_undo_and_redo_step_over_a_background_result(blank, tmp_path):
     assert bpy.data.objects["fuel"].neuvol.status.startswith("done: 25.00 dB")
 
 
+def test_a_retrain_keeps_the_previous_model_for_undo(blank, tmp_path):
+    """Retraining writes a new file beside the asset instead of over it, so Ctrl+Z (which puts
+    back the path and the embedded copy) finds the previous model, file and embedded copy alike."""
+    ops_compress, storage = addon_module("operators.compress"), addon_module("scene.storage")
+    training, jobs = addon_module("jobs.training_process"), addon_module("jobs")
+    obj = imported(blank)
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "scene.blend"))
+
+    def train(epochs):
+        output = ops_compress.training_output(bpy.data.objects["fuel"])
+        work = training.TrainingJob(fake_training_command(str(output), "--epochs", str(epochs)), output=str(output))
+        finish(jobs.start(ops_compress.track(bpy.data.objects["fuel"], work)))
+        return output
+
+    first = train(1)
+    assert first == tmp_path / "fuel.nvol"
+    bpy.ops.ed.undo_push(message="trained once")
+    second = train(2)
+    assert second == tmp_path / "fuel.2.nvol" and first.read_bytes() != second.read_bytes()
+    obj = bpy.data.objects["fuel"]
+    assert storage.asset_file(obj) == second and storage.embedded_bytes(obj) == second.read_bytes()
+    bpy.ops.ed.undo()
+    obj = bpy.data.objects["fuel"]
+    assert storage.asset_file(obj) == first and storage.embedded_bytes(obj) == first.read_bytes()
+    bpy.ops.ed.redo()
+    assert storage.asset_file(bpy.data.objects["fuel"]) == second
+    assert train(3) == tmp_path / "fuel.3.nvol"  # never over a model undo or redo can reach
+
+
 def test_a_background_render_and_decode_run_as_jobs(blank, fuel_asset, tmp_path):
     require_openvdb()
     jobs = addon_module("jobs")
@@ -410,7 +439,7 @@ def test_the_viewport_shows_the_training_snapshot_until_the_asset_is_saved(blank
     obj.neuvol.asset_path = str(out)
     assert not viewport.has_preview(obj)
     work = training.TrainingJob(fake_training_command(str(out), "--epochs", "100000", "--delay", "0.01",
-                                                      "--snapshot-from", str(fuel_asset)))
+                                                      "--snapshot-from", str(fuel_asset)), output=str(out))
     job = jobs.start(addon_module("operators.compress").track(obj, work))
     snapshot = tmp_path / "fuel.training.nvol"
     deadline = time.monotonic() + 600  # a bound for a hung child only

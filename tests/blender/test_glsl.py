@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from support.blender import MODULE, bpy, core_module, data_file
+from support.colour import srgb
 from support.requirements import require_module
 
 pytestmark = pytest.mark.blender
@@ -142,7 +143,9 @@ def test_the_overlay_draws_a_marched_frame_like_the_cpu_preview(gpu_ready):
     with offscreen.bind():
         fb = gpu.state.active_framebuffer_get()
         fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
-        overlay.draw_preview(None, None, cam.projection_matrix, (marched.rgba, marched.window_depth))
+        display = addon_module("render.display")
+        overlay.draw_preview(None, None, cam.projection_matrix, display.DisplaySettings("sRGB"), display.standard(),
+                             (marched.rgba, marched.window_depth))
         buf = fb.read_color(0, 0, cam.width, cam.height, 4, 0, "FLOAT")
     offscreen.free()
     buf.dimensions = cam.width * cam.height * 4
@@ -150,7 +153,7 @@ def test_the_overlay_draws_a_marched_frame_like_the_cpu_preview(gpu_ready):
     render = core_module("render.cpu_renderer")
     ref = render.render(core_module("evaluation.evaluator").AssetField(asset), cam, tf, render.RenderSettings(),
                         asset.normalised_to_world())
-    assert core_module("render.image_metrics").psnr(ref.rgba, drawn) >= 40.0
+    assert core_module("render.image_metrics").psnr(srgb(ref.rgba), drawn) >= 40.0  # as Standard shows it
 
 
 def _read_rgba(marched, cam) -> np.ndarray:

@@ -42,7 +42,7 @@ def test_job_reports_progress_then_done(tmp_path):
     job = TrainingJob(fake(output=str(out))).start()
     result = job.wait(interval=0.01, on_progress=lambda j: seen.append((j.fraction, j.status)))
     assert result.epochs == 5 and result.output == str(out)
-    assert out.read_bytes() == b"fake asset"
+    assert out.read_bytes() == b"fake asset after 5 epochs"
     assert [f for f, _ in seen] == pytest.approx([0.2, 0.4, 0.6, 0.8, 1.0])
     assert seen[-1][1].startswith("epoch 5/5 · 25.0 dB")
     assert job.fraction == 1.0 and not job.running and job.error is None
