@@ -9,6 +9,8 @@ so `import neuvol` stays free of bpy outside Blender.
 """
 from __future__ import annotations
 
+import threading
+
 import bpy
 
 from . import compat, handlers, jobs, package, preferences, properties
@@ -27,6 +29,8 @@ _registered: list = []  # (module, its classes registered so far), undone in rev
 def register() -> None:
     compat.expose_bundled_modules()  # OpenVDB for .vdb reading and writing (Blender 4.5+)
     package.use_user_caches()
+    # Walking the caches is file system work: on a thread, not at start-up's expense.
+    threading.Thread(target=package.prune_user_caches, args=(package.user_dir("blends"),), daemon=True).start()
     for module in MODULES:
         classes = []
         _registered.append((module, classes))

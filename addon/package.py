@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
+import time
 import sys
 import tempfile
 import uuid
@@ -60,6 +62,35 @@ def preferences():
     """The extension's preferences (addon/preferences.py), or None when it is not enabled."""
     addon = bpy.context.preferences.addons.get(ROOT_PACKAGE)
     return addon.preferences if addon is not None else None
+
+
+STALE_DAYS = 14
+"""Cache entries untouched this long are removed by prune_user_caches (a frame in use is touched
+each time it is shown)."""
+REGENERABLE = ("native", "training")
+"""The cache folders whose contents are made again on demand: decoded native-volume frames
+(content-named, decoded again when missing) and the hand-over files of trainings (removed when
+their training ends; left over only by a crash). Assets trained before a first save, preview VDBs
+and decoded volumes are not: saved files refer to them."""
+
+
+def prune_user_caches(root: Path, stale_days: float = STALE_DAYS, now: float | None = None) -> int:
+    """Remove, from every .blend's cache under `root` (user_dir("blends")), the regenerable entries
+    untouched for `stale_days` (files or hand-over folders, by their newest access or change); how
+    many. Touches no bpy (it runs on a thread) and never raises: what cannot be removed stays."""
+    cutoff = (time.time() if now is None else now) - stale_days * 86400.0
+    removed = 0
+    for kind in REGENERABLE:
+        for entry in root.glob(f"*/{kind}/*"):
+            try:
+                stats = [entry.stat()] + ([p.stat() for p in entry.rglob("*")] if entry.is_dir() else [])
+                if max(max(st.st_atime, st.st_mtime) for st in stats) >= cutoff:
+                    continue
+                shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+                removed += 1
+            except OSError:
+                continue
+    return removed
 
 
 def use_user_caches() -> None:

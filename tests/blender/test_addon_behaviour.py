@@ -464,3 +464,30 @@ def overlay_view():
 
     return SimpleNamespace(width=8, height=6), SimpleNamespace(view_matrix=Matrix.Identity(4),
                                                               window_matrix=Matrix.Identity(4))
+
+
+def test_stale_regenerable_caches_are_pruned_and_nothing_else(addon, tmp_path):
+    """Decoded native frames and left-over training hand-overs untouched for STALE_DAYS go; fresh
+    ones, assets trained before a first save, preview VDBs and decoded volumes stay."""
+    import os
+
+    package = addon_module("package")
+    old = time.time() - (package.STALE_DAYS + 1) * 86400.0
+    made = {}
+    for kind, name in (("native", "frame_a.vdb"), ("native", "frame_b.vdb"), ("training", "fuel-x1"),
+                       ("assets", "fuel.nvol"), ("previews", "fuel_64x33x32.vdb"), ("decoded", "fuel.vdb")):
+        path = tmp_path / "scene-0123456789" / kind / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if kind == "training":
+            path.mkdir()
+            (path / "volume.npy").write_bytes(b"x")
+            os.utime(path / "volume.npy", (old, old))
+        else:
+            path.write_bytes(b"x")
+        made[kind, name] = path
+    for path in made.values():
+        if path.name != "frame_b.vdb":
+            os.utime(path, (old, old))
+    assert package.prune_user_caches(tmp_path) == 2
+    gone = {key for key, path in made.items() if not path.exists()}
+    assert gone == {("native", "frame_a.vdb"), ("training", "fuel-x1")}
