@@ -23,6 +23,10 @@ written: what must read or write data (asset look-up, Images, nodes, native volu
 the main thread through a timer while the render thread waits; the marching itself stays on the
 render thread (CPU) so Blender stays responsive.
 
+GPU: in `blender -b` nothing creates a GPU context until a GPU engine renders; when the Render
+Device would take Blender's GPU module, `load_post` makes one (glsl_backend.wake_background_gpu)
+before the first frame, so a farm node's Cycles frames march on its GPU too.
+
 Failures are per placement: one object that cannot render does not drop the others. Each is
 reported (once per text in the UI); in a background render each is one stderr line naming the
 object and the file, and the process then stops with exit status 1 before the frame is written,
@@ -38,17 +42,19 @@ import threading
 import bpy
 import numpy as np
 
+from ...core.backends import choose
 from ...core.errors import NeuvolError
 from ...core.render.camera import Camera
 from ..package import preferences
 from ..reporting import notice_once
+from ..scene.objects import is_neural
 from ..scene.placement import box_to_world
 from ..scene.scene_time import object_time
 from ..scene.storage import asset_file, load_object_asset
-from . import compositing, native_volume
+from . import compositing, glsl_backend, native_volume
 from .images import store_image
 from .inputs import composite_settings, scene_camera, transfer_function
-from .renderer_cache import asset_renderer, clear_purpose
+from .renderer_cache import asset_renderer, clear_purpose, render_device
 from .selection import NEURAL, Placement, placements, wanted
 
 MAIN_THREAD_WAIT_S = 60.0
@@ -343,6 +349,22 @@ def on_render_end(scene, *_args) -> None:
     _on_main_thread(lambda: finish(scene))
 
 
+@bpy.app.handlers.persistent
+def on_load_post(*_args) -> None:
+    """A farm node (`blender -b shot.blend ...`): when the Render Device would take Blender's GPU
+    module (GPU, or Auto with nothing faster usable), give the process a GPU context before the
+    render starts, which nothing else does in the background (glsl_backend.wake_background_gpu)."""
+    if not bpy.app.background or not any(is_neural(o) for o in bpy.data.objects):
+        return
+    device = render_device()
+    try:
+        wants_gpu = device == glsl_backend.BACKEND.name or (device == "auto" and choose("auto") is None)
+    except NeuvolError:
+        return
+    if wants_gpu:
+        glsl_backend.wake_background_gpu()
+
+
 HANDLERS = (("render_init", on_render_init), ("render_pre", on_render_pre),
             ("frame_change_post", on_layer_evaluated), ("render_complete", on_render_end),
-            ("render_cancel", on_render_end))
+            ("render_cancel", on_render_end), ("load_post", on_load_post))

@@ -15,6 +15,7 @@ from __future__ import annotations
 import time as _time
 from dataclasses import dataclass
 
+import bpy
 import gpu
 import numpy as np
 from gpu_extras.batch import batch_for_shader
@@ -66,6 +67,42 @@ def gpu_status() -> tuple[bool, str]:
     except Exception as exc:  # noqa: BLE001 - no GPU context raises a plain SystemError/RuntimeError
         return False, f"Blender has no GPU context here ({' '.join(str(exc).split()) or type(exc).__name__})"
     return True, f"Blender's GPU module on {renderer} ({vendor}, {gpu.platform.backend_type_get()})"
+
+
+_woken: list[bool] = []
+
+
+def wake_background_gpu() -> bool:
+    """A GPU context for a background Blender (a farm node's `blender -b`): none exists there until
+    a GPU engine renders, so Cycles frames would always march on the CPU. A 4x4 Workbench render of
+    a scratch scene makes one (what the tests do); every app handler is set aside meanwhile, so
+    neither the artist's nor ours sees that render. Tried once per process; whether the GPU module
+    can draw now."""
+    if _woken or not bpy.app.background or gpu_status()[0]:
+        return gpu_status()[0]
+    _woken.append(True)
+    handlers = {name: list(h) for name in dir(bpy.app.handlers)
+                if isinstance(h := getattr(bpy.app.handlers, name), list)}
+    for name in handlers:
+        getattr(bpy.app.handlers, name).clear()
+    scene = bpy.data.scenes.new("neuvol GPU start")
+    camera = bpy.data.cameras.new("neuvol GPU start")
+    try:
+        scene.render.engine = "BLENDER_WORKBENCH"
+        scene.render.resolution_x = scene.render.resolution_y = 4
+        scene.camera = bpy.data.objects.new("neuvol GPU start", camera)
+        scene.collection.objects.link(scene.camera)
+        bpy.ops.render.render(scene=scene.name)
+    except Exception:  # noqa: BLE001 - no GPU to be had here: the CPU renders, as before
+        pass
+    finally:
+        if scene.camera is not None:
+            bpy.data.objects.remove(scene.camera)
+        bpy.data.cameras.remove(camera)
+        bpy.data.scenes.remove(scene)
+        for name, functions in handlers.items():
+            getattr(bpy.app.handlers, name).extend(functions)
+    return gpu_status()[0]
 
 
 def auto_status() -> tuple[bool, str]:

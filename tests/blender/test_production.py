@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from support.blender import MODULE, bpy, data_file, require_openvdb
+from support.blender import MODULE, bpy, core_module, data_file, require_openvdb
 from support.requirements import require_module
 from support.scenes import farm_render, fuel_in_front_of_a_camera, render_still, rendered
 
@@ -320,3 +320,19 @@ def test_a_surface_inside_the_volume_hides_only_what_is_behind_it(blank, fuel_as
     ours, old_front, old_behind = (float(np.abs(x - want)[covered].mean()) for x in (got[:, right], in_front, plane))
     print(f"covered pixels' mean error: slabs {ours:.4f}, all in front {old_front:.4f}, all behind {old_behind:.4f}")
     assert old_front > 4 * ours and old_behind > 4 * ours
+
+
+def test_a_farm_node_with_a_gpu_marches_on_it(blank, fuel_asset, tmp_path):
+    """`blender -b` has no GPU context until a GPU engine renders; with Render Device GPU the
+    extension makes one before a Cycles frame, so the volume is marched with Blender's GPU module
+    (Mesa's llvmpipe here) instead of falling back to the CPU, and the frame is the CPU's."""
+    obj, scene = fuel_in_front_of_a_camera(blank, fuel_asset)
+    obj.neuvol.embed = True
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shot.blend"))
+    on_cpu = farm_render(tmp_path / "shot.blend", tmp_path / "cpu.exr", preferences={"render_device": "cpu"})
+    assert on_cpu.returncode == 0, on_cpu.stderr[-2000:]
+    on_gpu = farm_render(tmp_path / "shot.blend", tmp_path / "gpu.exr", preferences={"render_device": "gpu"})
+    log = on_gpu.stdout + on_gpu.stderr
+    assert on_gpu.returncode == 0 and "on the CPU" not in log, log[-2000:]
+    psnr = core_module("render.image_metrics").psnr
+    assert psnr(rendered(tmp_path / "cpu.exr"), rendered(tmp_path / "gpu.exr")) >= 35.0
