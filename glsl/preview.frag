@@ -41,7 +41,14 @@ void main()
   if (c.a <= 0.0) {
     discard;
   }
+#ifdef COMPARE_DEPTH
+  /* No gl_FragDepth on this GPU backend (viewport.writes_depth): the depth test, by hand. */
+  if (texture(window_depth, uv).r > texture(scene_depth, uv).r) {
+    discard;
+  }
+#else
   gl_FragDepth = texture(window_depth, uv).r;
+#endif
   vec3 shown = pow(max(to_display(c.rgb * exposure_scale), vec3(0.0)), vec3(inverse_gamma));
   color = vec4(srgbTarget ? srgb_to_linear(shown) : shown, c.a);
 }

@@ -211,13 +211,20 @@ def make_render_job(placement: Placement, region, region_3d):
     return for_scale
 
 
-_shader: list = []
+_shaders: dict[bool, object] = {}  # compares depth itself -> the shader
 _shader_failed: list[str] = []
 
 
-def preview_shader():
-    """The depth-tested preview shader (glsl/preview.*), built once."""
-    if not _shader:
+def writes_depth() -> bool:
+    """Whether the preview shader may write gl_FragDepth: on OpenGL always, on Metal and Vulkan only
+    declared (`depth_write`, 4.5+; 4.2 on a Mac has neither). Without it the shader compares depths
+    itself against a copy of the framebuffer's depth, read back at each draw: slower, the same picture."""
+    return gpu.platform.backend_type_get() == "OPENGL" or hasattr(gpu.types.GPUShaderCreateInfo, "depth_write")
+
+
+def preview_shader(compare_depth: bool = False):
+    """The depth-tested preview shader (glsl/preview.*), built once per way of testing depth."""
+    if compare_depth not in _shaders:
         info = gpu.types.GPUShaderCreateInfo()
         interface = gpu.types.GPUStageInterfaceInfo("neuvol_preview")
         interface.smooth("VEC2", "uv")
@@ -226,6 +233,9 @@ def preview_shader():
         info.sampler(0, "FLOAT_2D", "image")
         info.sampler(1, "FLOAT_2D", "window_depth")
         info.sampler(2, "FLOAT_3D", "display_lut")
+        if compare_depth:
+            info.sampler(3, "FLOAT_2D", "scene_depth")
+            info.define("COMPARE_DEPTH", "1")
         info.push_constant("FLOAT", "exposure_scale")
         info.push_constant("FLOAT", "inverse_gamma")
         info.push_constant("BOOL", "srgbTarget")  # Blender sets it at bind: the framebuffer stores sRGB
@@ -233,12 +243,20 @@ def preview_shader():
         info.define("LUT_LOG_MIN", repr(display.LOG_MIN))
         info.define("LUT_LOG_MAX", repr(display.LOG_MAX))
         info.fragment_out(0, "VEC4", "color")
-        if hasattr(info, "depth_write"):  # Metal and Vulkan need gl_FragDepth declared (4.5+)
+        if not compare_depth and hasattr(info, "depth_write"):  # Metal and Vulkan need gl_FragDepth declared (4.5+)
             info.depth_write("ANY")
         info.vertex_source((GLSL_DIR / "preview.vert").read_text())
         info.fragment_source((GLSL_DIR / "preview.frag").read_text())
-        _shader.append(gpu.shader.create_from_info(info))
-    return _shader[0]
+        _shaders[compare_depth] = gpu.shader.create_from_info(info)
+    return _shaders[compare_depth]
+
+
+def _framebuffer_depth():
+    """A texture of the bound framebuffer's depth over the current viewport (writes_depth's fallback)."""
+    x, y, w, h = gpu.state.viewport_get()
+    depth = gpu.state.active_framebuffer_get().read_depth(x, y, w, h)
+    depth.dimensions = w * h
+    return gpu.types.GPUTexture((w, h), format="R32F", data=depth)
 
 
 def window_depth(depth: np.ndarray, projection) -> np.ndarray:
@@ -268,16 +286,20 @@ def draw_preview(rgba: np.ndarray, depth: np.ndarray, projection, colour: displa
     matrix) and colour-managed by `colour` (its `lut`: display.lut). Returns the GPU textures, for
     reuse while the image and view are unchanged."""
     textures = textures or _textures(rgba, depth, projection)
-    shader = preview_shader()
+    compare_depth = not writes_depth()
+    shader = preview_shader(compare_depth)
     batch = batch_for_shader(shader, "TRI_STRIP", {"pos": ((-1, -1), (1, -1), (-1, 1), (1, 1))})
     shader.bind()
     shader.uniform_sampler("image", textures[0])
     shader.uniform_sampler("window_depth", textures[1])
+    scene_depth = _framebuffer_depth() if compare_depth else None  # held until drawn: a freed texture reads 0
+    if scene_depth is not None:
+        shader.uniform_sampler("scene_depth", scene_depth)
     shader.uniform_sampler("display_lut", lut)
     shader.uniform_float("exposure_scale", 2.0 ** colour.exposure)
     shader.uniform_float("inverse_gamma", 1.0 / max(colour.gamma, 1e-3))
     gpu.state.blend_set("ALPHA_PREMULT")
-    gpu.state.depth_test_set("LESS_EQUAL")
+    gpu.state.depth_test_set("NONE" if compare_depth else "LESS_EQUAL")
     gpu.state.depth_mask_set(False)
     batch.draw(shader)
     gpu.state.depth_test_set("NONE")

@@ -137,11 +137,14 @@ def test_preview_image_draws_into_a_framebuffer(gpu_ready):
     np.testing.assert_allclose(drawn, srgb(rgba), atol=3e-3)
 
 
-def test_preview_is_hidden_by_what_lies_in_front(gpu_ready):
+@pytest.mark.parametrize("writes_depth", [True, False], ids=["gl_FragDepth", "compared-in-the-shader"])
+def test_preview_is_hidden_by_what_lies_in_front(gpu_ready, monkeypatch, writes_depth):
     """The preview is depth-tested: a mesh nearer than the volume hides it, one behind does not;
-    pixels that never reached the depth threshold sit at the far plane."""
+    pixels that never reached the depth threshold sit at the far plane. The same where the shader
+    may not write gl_FragDepth (Metal in 4.2) and compares depths itself."""
     gpu = gpu_ready
     overlay = addon_module("render.viewport")
+    monkeypatch.setattr(overlay, "writes_depth", lambda: writes_depth)
     near, far = 0.1, 100.0
     projection = Matrix(((1, 0, 0, 0), (0, 1, 0, 0), (0, 0, -(far + near) / (far - near), -2 * far * near / (far - near)),
                          (0, 0, -1, 0)))
