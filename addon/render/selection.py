@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import bpy
 import numpy as np
 
 from ...core.util.choices import Choice, values
@@ -39,11 +40,12 @@ class Placement:
     obj: object               # the original object: its settings, asset and look
     matrix_world: np.ndarray  # (4, 4) its placement (the instance's matrix for an instance)
     key: str                  # unique among one depsgraph's placements (names the object and its instancer)
+    instancer: str | None = None  # the name of what instances it; None: placed directly
 
     @property
     def label(self) -> str:
         """How messages name it: the object, and for an instance what instances it."""
-        return self.obj.name if "/" not in self.key else f"{self.obj.name} (instanced by {self.key.split('/')[0]})"
+        return self.obj.name if self.instancer is None else f"{self.obj.name} (instanced by {self.instancer})"
 
 
 def direct(obj) -> Placement:
@@ -85,15 +87,17 @@ def placements(depsgraph, keep) -> list[Placement]:
         original = (inst.instance_object if inst.is_instance else inst.object).original
         if not keep(original):
             continue
+        instancer = None
         if inst.is_instance:
             if render and original.hide_render:
                 continue
-            key = f"{inst.parent.original.name}/{original.name}/{tuple(inst.persistent_id)}"
+            instancer = inst.parent.original.name
+            key = f"{instancer}/{original.name}/{tuple(inst.persistent_id)}"
         else:
             if render and not renders_in(original, view_layer):
                 continue
             key = original.name
-        out.append(Placement(original, np.array(inst.matrix_world, dtype=np.float64), key))
+        out.append(Placement(original, np.array(inst.matrix_world, dtype=np.float64), key, instancer))
     return out
 
 
@@ -103,5 +107,14 @@ def final_objects(scene, how: str) -> list:
 
 
 def neural_objects(scene, view_layer, how: str) -> list:
-    """Those of `final_objects` that `view_layer` renders."""
-    return [o for o in final_objects(scene, how) if renders_in(o, view_layer)]
+    """Those of `final_objects` that `view_layer` renders, and the objects its depsgraph shows only
+    as instances (a collection instance of a collection the view layer excludes, Geometry Nodes)."""
+    found = {o.session_uid: o for o in final_objects(scene, how) if renders_in(o, view_layer)}
+    if not any(wanted(o, how) for o in bpy.data.objects):
+        return list(found.values())
+    depsgraph = view_layer.depsgraph
+    depsgraph.update()  # the view layer's own evaluation may predate its latest change
+    for p in placements(depsgraph, lambda o: wanted(o, how)):
+        if p.instancer is not None:
+            found.setdefault(p.obj.session_uid, p.obj)
+    return list(found.values())

@@ -60,7 +60,11 @@ def native_volume_object(context, name: str, vdb_path: str, parent, in_unit_box:
     volume = bpy.data.volumes.new(name)
     volume.filepath = vdb_path
     obj = bpy.data.objects.new(name, volume)
-    link(context, obj)
+    home = next((c for c in parent.users_collection if c.library is None), None)
+    if home is not None:  # beside the Empty: instancing its collection instances the Volume with it
+        home.objects.link(obj)
+    else:
+        link(context, obj)
     obj.parent = parent
     if in_unit_box:
         obj.matrix_parent_inverse = Matrix.Identity(4)

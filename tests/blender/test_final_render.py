@@ -233,6 +233,52 @@ def uniform_asset(tmp_path) -> Path:
     return path
 
 
+def test_a_native_volume_renders_through_a_collection_instance(blank, tmp_path):
+    """Final Render Native inside a collection that only an instance shows (the collection itself
+    excluded from the view layer): its frame is decoded and the engine renders it where the
+    instance puts it, as much of it as where the object itself stands."""
+    require_openvdb()
+    assert bpy.ops.neuvol.import_volume(filepath=str(uniform_asset(tmp_path))) == {"FINISHED"}
+    obj = blank.active_object
+    obj.scale = (0.25, 0.25, 0.25)
+    obj.neuvol.density_scale = 0.05
+    scene = blank.scene
+    smoke = bpy.data.collections.new("Smoke")
+    scene.collection.children.link(smoke)
+    for collection in list(obj.users_collection):
+        collection.objects.unlink(obj)
+    smoke.objects.link(obj)
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "instanced.blend"))
+    obj.neuvol.final_render = "native"
+    assert smoke in obj.neuvol.decoded.users_collection  # beside its Empty: instanced with it
+    cam_data = bpy.data.cameras.new("Camera")
+    cam_data.type = "ORTHO"
+    cam_data.ortho_scale = 0.5
+    cam = bpy.data.objects.new("Camera", cam_data)
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    cycles(scene)
+    scene.cycles.samples = 16
+    scene.render.resolution_x = scene.render.resolution_y = 16
+
+    def centre_alpha(name):
+        scene.render.filepath = str(tmp_path / f"{name}.exr")
+        assert bpy.ops.render.render(write_still=True) == {"FINISHED"}
+        return rendered(tmp_path / f"{name}.exr")[4:12, 4:12, 3].mean()
+
+    cam.location = (*obj.matrix_world.translation.xy, obj.matrix_world.translation.z + 2.0)
+    direct = centre_alpha("direct")
+    instancer = bpy.data.objects.new("Smoke instance", None)
+    instancer.instance_type, instancer.instance_collection = "COLLECTION", smoke
+    instancer.location = (10.0, 0.0, 0.0)
+    scene.collection.objects.link(instancer)
+    blank.view_layer.layer_collection.children["Smoke"].exclude = True
+    assert addon_module("render.native_volume").show_frames(scene, render=True) == 1  # found through the instance
+    cam.location.x += 10.0
+    through_instance = centre_alpha("instanced")
+    assert direct > 0.05 and abs(through_instance - direct) <= 0.03, (direct, through_instance)
+
+
 def test_native_volumes_are_decoded_per_frame_and_match_beer_lambert(blank, tmp_path):
     require_openvdb()
     asset_path = uniform_asset(tmp_path)
