@@ -1,5 +1,6 @@
-"""File › External Data entries for neural volumes: what Blender's Find Missing Files and Report
-Missing Files do for images and caches, for the assets and sources (`addon/scene/storage.py`)."""
+"""File › External Data entries for neural volumes: what Blender's Pack Resources, Find Missing
+Files and Report Missing Files do for images and caches, for the assets and sources
+(`addon/scene/storage.py`)."""
 from __future__ import annotations
 
 import bpy
@@ -43,13 +44,28 @@ class NEUVOL_OT_report_missing_files(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class NEUVOL_OT_pack_assets(bpy.types.Operator):
+    """Embed every neural volume's asset in the .blend, whatever its size, so the file alone is enough (Automatically Pack Resources does it at each save)"""
+
+    bl_idname = "neuvol.pack_assets"
+    bl_label = "Pack Neural Volume Assets"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        packed, missing = storage.pack_assets()
+        self.report({"WARNING"} if missing else {"INFO"},
+                    f"Packed {packed} neural volume asset(s)" + (f"; {missing} not found" if missing else ""))
+        return {"FINISHED"}
+
+
 def menu_external_data(self, context) -> None:
     self.layout.separator()
+    self.layout.operator(NEUVOL_OT_pack_assets.bl_idname)
     self.layout.operator(NEUVOL_OT_find_missing_files.bl_idname)
     self.layout.operator(NEUVOL_OT_report_missing_files.bl_idname)
 
 
-CLASSES = (NEUVOL_OT_find_missing_files, NEUVOL_OT_report_missing_files)
+CLASSES = (NEUVOL_OT_pack_assets, NEUVOL_OT_find_missing_files, NEUVOL_OT_report_missing_files)
 
 
 def register() -> None:

@@ -222,6 +222,24 @@ def load_object_asset(obj):
     return asset
 
 
+
+def pack_assets() -> tuple[int, int]:
+    """Embed every local neural object's asset, whatever its size (what Pack Resources does for
+    Blender's own files, and what saving does under Automatically Pack Resources); (packed, not
+    found): an object whose file is missing keeps what it has."""
+    packed = missing = 0
+    for obj in _local_neural_objects():
+        path = asset_file(obj)
+        if path is None or not path.is_file():
+            missing += embedded_bytes(obj) is None and path is not None
+            continue
+        if not obj.neuvol.embed:
+            obj.neuvol.embed = True  # its update embeds the file's bytes
+        else:
+            sync_embedding(obj)
+        packed += 1
+    return packed, missing
+
 # ------------------------------------------------------------------------------- handlers
 
 
@@ -270,6 +288,8 @@ def on_save_pre(filepath, *_args) -> None:
     _before_save.update(_snapshot())
     old = bpy.data.filepath
     new_dir = os.path.dirname(os.path.abspath(filepath))
+    if bpy.data.use_autopack:  # File > External Data > Automatically Pack Resources
+        pack_assets()
     move_assets_next_to_blend(filepath)
     for obj in _local_neural_objects():
         if old and os.path.dirname(os.path.abspath(old)) != new_dir:

@@ -336,3 +336,25 @@ def test_a_farm_node_with_a_gpu_marches_on_it(blank, fuel_asset, tmp_path):
     assert on_gpu.returncode == 0 and "on the CPU" not in log, log[-2000:]
     psnr = core_module("render.image_metrics").psnr
     assert psnr(rendered(tmp_path / "cpu.exr"), rendered(tmp_path / "gpu.exr")) >= 35.0
+
+
+def test_pack_resources_packs_assets_of_any_size(blank, fuel_asset, tmp_path):
+    """An asset kept external (above the Embed Assets Up To size) is embedded by File › External
+    Data › Pack Neural Volume Assets, and at each save under Automatically Pack Resources: the
+    .blend then renders without the file."""
+    storage = sys.modules[f"{MODULE}.addon.scene.storage"]
+    shutil.copy(fuel_asset, tmp_path / "big.nvol")
+    assert bpy.ops.neuvol.import_volume(filepath=str(tmp_path / "big.nvol")) == {"FINISHED"}
+    obj = blank.active_object
+    obj.neuvol.embed = False
+    assert storage.embedded_bytes(obj) is None
+    assert bpy.ops.neuvol.pack_assets() == {"FINISHED"}
+    assert obj.neuvol.embed and storage.embedded_bytes(obj) == (tmp_path / "big.nvol").read_bytes()
+
+    obj.neuvol.embed = False
+    bpy.data.use_autopack = True
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shot.blend"))
+    (tmp_path / "big.nvol").unlink()
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "shot.blend"))
+    obj = bpy.data.objects["big"]
+    assert obj.neuvol.embed and storage.load_object_asset(obj).dims == (64, 33, 32)
