@@ -219,9 +219,15 @@ def sync_render_visibility(obj) -> None:
             decoded.hide_render = hidden
 
 
-def _decode_job(scene, obj, asset, time, dims, path: Path) -> jobs.Job:
-    """Decode one frame on a worker thread; its finish shows it (if the object still wants that
-    frame) and keeps the cache under its bound."""
+AHEAD = 3
+"""Frames decoded ahead of the playhead while the animation plays in the UI, one background job
+at a time, so playback finds them decoded."""
+
+
+def _decode_job(scene, obj, asset, time, dims, path: Path, show: bool = True, playing: bool = False) -> jobs.Job:
+    """Decode one frame on a worker thread; its finish shows it (`show`: the frame asked for, not
+    one decoded ahead) and keeps the cache under its bound, then, when started during playback,
+    decodes the next frame ahead (at most AHEAD past the playhead, so it ends soon after playback)."""
     sampler = point_sampler(asset)  # chosen here, on the main thread: it follows the Render Device
     limit = scene.neuvol.native_cache_mb * 2**20
 
@@ -233,18 +239,43 @@ def _decode_job(scene, obj, asset, time, dims, path: Path) -> jobs.Job:
         _written.add(path)
 
     def finish(job, current) -> str:
-        if current is not None and path.is_file():
+        if current is not None and path.is_file() and show:
             _show_decoded(current, path, asset, limit)
+        if current is not None:
+            decode_ahead(bpy.context.scene, current, playing)
         return f"{job.label}: native volume frame decoded into {path.name}"
 
     return jobs.Job("Decoding", obj.name, WorkerJob(work), finish=finish, object_uid=obj.session_uid)
 
 
-def show_frame(scene, obj, wait: bool = True) -> Path | None:
+def _playing() -> bool:
+    screen = bpy.context.screen
+    return screen is not None and screen.is_animation_playing
+
+
+def decode_ahead(scene, obj, playing: bool) -> bool:
+    """While the animation plays: start decoding the first of the next AHEAD frames not decoded
+    yet, unless the object is decoding already; whether a job started."""
+    if not playing or jobs.job_of(obj, "Decoding") is not None:
+        return False
+    asset = load_object_asset(obj)
+    if len(asset.keyframes) == 1:
+        return False
+    dims = decode_dims(obj, asset)
+    for k in range(1, AHEAD + 1):
+        time = object_time(obj, scene, ahead=k)
+        path = frame_file(asset, time, dims)
+        if not path.is_file():
+            jobs.start(_decode_job(scene, obj, asset, time, dims, path, show=False, playing=True))
+            return True
+    return False
+
+
+def show_frame(scene, obj, wait: bool = True, playing: bool = False) -> Path | None:
     """Show the object's frame at the scene's current frame: at once when it is decoded already;
     else decoded here (`wait`: renders and scripts) or by a background job that shows it when done
     (the viewport: the UI never stalls, the neural preview shows meanwhile); the file, or None
-    while its job runs."""
+    while its job runs. `playing`: the animation plays, so frames ahead are decoded too."""
     asset = load_object_asset(obj)
     time = object_time(obj, scene)
     dims = decode_dims(obj, asset)
@@ -253,8 +284,10 @@ def show_frame(scene, obj, wait: bool = True) -> Path | None:
         os.utime(path)  # most recently used
     elif not wait:
         if jobs.job_of(obj, "Decoding") is None:
-            jobs.start(_decode_job(scene, obj, asset, time, dims, path))
+            jobs.start(_decode_job(scene, obj, asset, time, dims, path, playing=playing))
         return None
+    if not wait:
+        decode_ahead(scene, obj, playing)
     else:
         sampler = point_sampler(asset)
         try:
@@ -290,7 +323,7 @@ def show_frames(scene, render: bool) -> int:
     failures = []
     for obj in objects:  # each on its own: one broken asset does not keep the others' frames
         try:
-            show_frame(scene, obj, wait=render or bpy.app.background)
+            show_frame(scene, obj, wait=render or bpy.app.background, playing=not render and _playing())
         except Exception as e:  # noqa: BLE001 - collected and raised below
             reason = str(e) if isinstance(e, NeuvolError) else f"{type(e).__name__}: {e}"
             failures.append(f"native volume of {obj.name!r} not shown: {reason}")

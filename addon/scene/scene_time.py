@@ -19,15 +19,16 @@ from .storage import load_object_asset
 OFFSET_KEY = "neuvol_frame_offset"
 
 
-def object_time(obj, scene=None, asset=None) -> float | None:
-    """The source frame an object shows at the scene's current frame; None for a single volume.
-    `asset`: what is shown (a training snapshot), when it is not the object's asset."""
+def object_time(obj, scene=None, asset=None, ahead: int = 0) -> float | None:
+    """The source frame an object shows at the scene's current frame (or `ahead` frames later);
+    None for a single volume. `asset`: what is shown (a training snapshot), when it is not the
+    object's asset."""
     asset = asset if asset is not None else load_object_asset(obj)
     keys = asset.keyframes
     if len(keys) == 1:
         return None
     scene = scene if scene is not None else bpy.context.scene
-    t = scene.frame_current + scene.frame_subframe + float(obj.get(OFFSET_KEY, 0.0))
+    t = scene.frame_current + ahead + scene.frame_subframe + float(obj.get(OFFSET_KEY, 0.0))
     return min(max(t, keys[0]), keys[-1])
 
 

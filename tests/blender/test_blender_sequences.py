@@ -272,3 +272,31 @@ def test_compress_then_decode_to_a_native_sequence_in_step(blank, smoke_dir, tmp
 
 class _Region3D:
     view_matrix = window_matrix = ((1.0, 0.0), (0.0, 1.0))
+
+
+def test_playback_decodes_the_next_frames_ahead(blank, plume_asset, tmp_path):
+    """A sequence shown as a native volume in the UI: while the animation plays, the frames after
+    the playhead are decoded in the background one after another (AHEAD of them), so playback
+    finds them ready; without playback nothing is decoded ahead."""
+    require_openvdb()
+    native_volume, jobs = addon_module("render.native_volume"), addon_module("jobs")
+    assert bpy.ops.neuvol.import_volume(filepath=str(plume_asset)) == {"FINISHED"}
+    obj = blank.active_object
+    obj.neuvol.decode_resolution = (8, 8, 8)
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "play.blend"))
+    scene = blank.scene
+    scene.frame_set(1)
+    obj.neuvol.final_render = "native"  # shows (decodes) frame 1
+
+    def run_jobs():
+        while jobs.JOBS:
+            jobs.tick()
+
+    run_jobs()
+    asset, dims = addon_module("scene.storage").load_object_asset(obj), (8, 8, 8)
+    ahead = [native_volume.frame_file(asset, 1.0 + k, dims) for k in range(1, native_volume.AHEAD + 1)]
+    assert not native_volume.decode_ahead(scene, obj, playing=False) and not any(p.exists() for p in ahead)
+    assert native_volume.show_frame(scene, obj, wait=False, playing=True) is not None
+    run_jobs()  # each finished frame starts the next while the animation plays
+    assert all(p.is_file() for p in ahead)
+    assert native_volume.decode_ahead(scene, obj, playing=True) is False  # all there: nothing to do
