@@ -231,7 +231,8 @@ def pack_assets() -> tuple[int, int]:
     for obj in _local_neural_objects():
         path = asset_file(obj)
         if path is None or not path.is_file():
-            missing += embedded_bytes(obj) is None and path is not None
+            if path is not None and embedded_bytes(obj) is None:
+                missing += 1
             continue
         if not obj.neuvol.embed:
             obj.neuvol.embed = True  # its update embeds the file's bytes
