@@ -62,7 +62,8 @@ def own_asset_path(obj) -> None:
     must not train over its original's asset."""
     mine = asset_file(obj)
     if mine is None or any(o is not obj and is_neural(o) and asset_file(o) == mine for o in bpy.data.objects):
-        obj.neuvol.asset_path = default_asset_path(obj)
+        # set_path records it too: the copied record of the original's file must not resolve instead
+        set_path(obj, "asset_path", bpy.path.abspath(default_asset_path(obj)))
 
 
 def training_output(obj) -> Path:
