@@ -36,6 +36,8 @@ import numpy as np
 from mathutils import Matrix
 
 from ...core.errors import NeuvolError
+from ...core.volume.files import write_volume
+from ...core.volume.volume import Volume
 from .. import jobs
 from ..compat import node_material, openvdb_status
 from ..jobs.worker import WorkerJob
@@ -105,12 +107,19 @@ def decode_dims(obj, asset) -> tuple[int, int, int]:
     return res if all(res) else tuple(int(d) for d in asset.dims)
 
 
-def decode_frame(asset, time: float | None, dims, path: Path, sampler=None) -> None:
-    """Write the asset at `time` to `path` (atomically: all or nothing)."""
-    from ...core.evaluation.to_files import write_decoded  # numba: loaded at the first decode, not at start-up
+def decode_frame(asset, time: float | None, dims, sampler=None) -> np.ndarray:
+    """The asset at `time` decoded at `dims`, normalised (0..1, what a Principled Volume reads):
+    numpy only, so a worker thread may run it."""
+    from ...core.evaluation.evaluator import decode_normalised  # numba: loaded at the first decode, not at start-up
 
-    write_decoded(asset, [(path, time)], dims, normalised=True,
-                  index_to_world=voxel_index_to_local(dims, asset.dims), sampler=sampler)
+    return decode_normalised(asset, tuple(dims), time, sampler).astype(np.float32)
+
+
+def write_frame(path: Path, data: np.ndarray, asset) -> None:
+    """Write a decoded frame (atomically), on the main thread: OpenVDB writing on a worker while
+    Blender pushed an undo step crashed bpy 5.0.1 (a segfault inside the write)."""
+    write_volume(path, Volume(data, voxel_index_to_local(data.shape[::-1], asset.dims)))
+    _written.add(path)
 
 
 def trim(folder: Path, limit_bytes: int, keep: set[Path], mine: set[Path]) -> int:
@@ -231,15 +240,17 @@ def _decode_job(scene, obj, asset, time, dims, path: Path, show: bool = True, pl
     sampler = point_sampler(asset)  # chosen here, on the main thread: it follows the Render Device
     limit = scene.neuvol.native_cache_mb * 2**20
 
+    decoded = []
+
     def work(job):
         try:
-            decode_frame(asset, time, dims, path, sampler)
+            decoded.append(decode_frame(asset, time, dims, sampler))
         finally:
             sampler.close()
-        _written.add(path)
 
     def finish(job, current) -> str:
-        if current is not None and path.is_file() and show:
+        write_frame(path, decoded[0], asset)
+        if current is not None and show:
             _show_decoded(current, path, asset, limit)
         if current is not None:
             decode_ahead(bpy.context.scene, current, playing)
@@ -286,15 +297,14 @@ def show_frame(scene, obj, wait: bool = True, playing: bool = False) -> Path | N
         if jobs.job_of(obj, "Decoding") is None:
             jobs.start(_decode_job(scene, obj, asset, time, dims, path, playing=playing))
         return None
-    if not wait:
-        decode_ahead(scene, obj, playing)
     else:
         sampler = point_sampler(asset)
         try:
-            decode_frame(asset, time, dims, path, sampler)
+            write_frame(path, decode_frame(asset, time, dims, sampler), asset)
         finally:
             sampler.close()
-        _written.add(path)
+    if not wait:
+        decode_ahead(scene, obj, playing)
     _show_decoded(obj, path, asset, scene.neuvol.native_cache_mb * 2**20)
     return path
 
