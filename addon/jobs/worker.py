@@ -5,10 +5,12 @@
 `result`, `error`, `cancel()`, `close()`, `wait()`. The work function never touches bpy (what it
 needs is read on the main thread before it starts); it reports with `job.report(fraction,
 status)` and calls `job.check()` where stopping is safe, which raises `Cancelled` once the user
-cancelled. Nothing here imports bpy.
+cancelled; what may not run beside Blender's main thread it hands over with `job.on_main(fn)`.
+Nothing here imports bpy.
 """
 from __future__ import annotations
 
+import queue
 import threading
 import time
 import traceback
@@ -37,6 +39,7 @@ class WorkerJob:
     inline: bool = False  # run on the calling (main) thread at start(): work on Blender's GPU context
     _thread: threading.Thread | None = field(default=None, repr=False)
     _done: bool = field(default=False, repr=False)
+    _calls: queue.SimpleQueue = field(default_factory=queue.SimpleQueue, repr=False)
 
     def start(self) -> "WorkerJob":
         if self.inline:
@@ -72,7 +75,37 @@ class WorkerJob:
         if self.cancelled:
             raise Cancelled
 
+    def on_main(self, fn: Callable) -> Callable:
+        """`fn` as the work may call it: run on the thread that drives the job (Blender's main
+        thread, in `poll()` and `wait()`) while the worker waits for its result. For what must not
+        run beside Blender: OpenVDB writing a file on a worker while Blender pushed an undo step
+        segfaulted bpy 5.0.1."""
+        def call(*args, **kwargs):
+            if self._thread is None or threading.current_thread() is not self._thread:
+                return fn(*args, **kwargs)
+            done, outcome = threading.Event(), {}
+            self._calls.put((lambda: fn(*args, **kwargs), done, outcome))
+            done.wait()
+            if "error" in outcome:
+                raise outcome["error"]
+            return outcome["value"]
+        return call
+
+    def _run_calls(self) -> None:
+        while True:
+            try:
+                thunk, done, outcome = self._calls.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                outcome["value"] = thunk()
+            except BaseException as exc:  # noqa: BLE001 - raised again on the worker, where it belongs
+                outcome["error"] = exc
+            finally:
+                done.set()
+
     def poll(self, on_event=None) -> list:
+        self._run_calls()
         return []
 
     def cancel(self) -> None:
@@ -87,12 +120,14 @@ class WorkerJob:
     def close(self) -> None:
         if self.running:
             self.cancel()
-        if self._thread is not None:
-            self._thread.join()
+        while self._thread is not None and self._thread.is_alive():
+            self._run_calls()  # a worker waiting on a hand-over must get its answer to end
+            self._thread.join(0.05)
 
     def wait(self, interval: float = 0.1, on_progress=None):
         """Block until done (an operator's blocking `execute`); returns the result or raises."""
         while self.running:
+            self._run_calls()
             if on_progress is not None:
                 on_progress(self)
             time.sleep(interval)

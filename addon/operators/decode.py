@@ -15,6 +15,7 @@ import os
 import bpy
 
 from ...core.errors import NeuvolError
+from ...core.volume.files import write_volume
 from ...core.volume.sequence import parse_pattern
 from .. import jobs
 from ..compat import BLEND_RELATIVE, openvdb_status
@@ -64,7 +65,7 @@ def decode_job(obj, dims: tuple[int, int, int], filepath: str) -> jobs.Job:
         os.makedirs(os.path.dirname(str(outputs[0][0])), exist_ok=True)
         try:
             write_decoded(asset, outputs, dims, normalised=True, index_to_world=voxel_index_to_local(dims, asset.dims),
-                          sampler=sampler, progress=progress)
+                          sampler=sampler, progress=progress, write=job.on_main(write_volume))
         finally:
             sampler.close()
 

@@ -116,8 +116,9 @@ def decode_frame(asset, time: float | None, dims, sampler=None) -> np.ndarray:
 
 
 def write_frame(path: Path, data: np.ndarray, asset) -> None:
-    """Write a decoded frame (atomically), on the main thread: OpenVDB writing on a worker while
-    Blender pushed an undo step crashed bpy 5.0.1 (a segfault inside the write)."""
+    """Write a decoded frame (atomically); on the main thread (a worker hands it over with
+    WorkerJob.on_main: OpenVDB writing on a worker while Blender pushed an undo step segfaulted
+    bpy 5.0.1)."""
     write_volume(path, Volume(data, voxel_index_to_local(data.shape[::-1], asset.dims)))
     _written.add(path)
 
@@ -240,16 +241,13 @@ def _decode_job(scene, obj, asset, time, dims, path: Path, show: bool = True, pl
     sampler = point_sampler(asset)  # chosen here, on the main thread: it follows the Render Device
     limit = scene.neuvol.native_cache_mb * 2**20
 
-    decoded = []
-
     def work(job):
         try:
-            decoded.append(decode_frame(asset, time, dims, sampler))
+            job.on_main(write_frame)(path, decode_frame(asset, time, dims, sampler), asset)
         finally:
             sampler.close()
 
     def finish(job, current) -> str:
-        write_frame(path, decoded[0], asset)
         if current is not None and show:
             _show_decoded(current, path, asset, limit)
         if current is not None:

@@ -37,14 +37,15 @@ def box_index_to_world(asset: Asset, dims: tuple[int, int, int]) -> np.ndarray:
 def write_decoded(asset: Asset, outputs: list[tuple[Path, float | None]], dims: tuple[int, int, int] | None = None,
                   *, dtype: str = "float32", normalised: bool = False, index_to_world: np.ndarray | None = None,
                   grid_name: str = DEFAULT_GRID, sampler=None,
-                  progress: Callable[[int, int], None] | None = None) -> None:
+                  progress: Callable[[int, int], None] | None = None, write: Callable = write_volume) -> None:
     """Decode the asset at each (file, time) and write the files (.raw, .npy, .vdb).
 
     normalised: values 0..1 over the source's range (what a Blender Principled Volume reads)
     instead of source units. index_to_world: the files' transform; default the asset's box at
     `dims`. Integer dtypes are rounded and clipped. sampler: what evaluates the network
     (core/backends.PointSampler for --device; default the CPU evaluator), built once for all
-    frames. progress(done, total) runs after each frame.
+    frames. progress(done, total) runs after each frame. write(path, volume, grid_name=) writes
+    each file (`write_volume`; Blender's add-on hands it to the main thread, where OpenVDB is safe).
     """
     dims = tuple(int(d) for d in (dims or asset.dims))
     outputs = [(Path(path), time) for path, time in outputs]
@@ -62,7 +63,7 @@ def write_decoded(asset: Asset, outputs: list[tuple[Path, float | None]], dims: 
             tmp = staging[path.parent] / path.name
             try:
                 data = _values(asset, dims, time, dtype, normalised, sampler)
-                write_volume(tmp, Volume(data, to_world), grid_name=grid_name)
+                write(tmp, Volume(data, to_world), grid_name=grid_name)
             except NeuvolError as e:  # name the target, not the staging folder
                 raise NeuvolError(str(e).replace(str(tmp), str(path))) from None
             staged.append((tmp, path))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import pytest
 from support.blender import fake_training_command
 from neuvol.addon.jobs.training_process import (TrainingJob, child_environment, cli_command, format_phase,
                                                 format_progress)
-from neuvol.addon.jobs.worker import JobError
+from neuvol.addon.jobs.worker import JobError, WorkerJob
 from neuvol.core.train.events import Phase, Progress
 
 
@@ -167,3 +168,26 @@ def test_the_training_child_gets_a_minimal_environment():
         "NEUVOL_CACHE_DIR": "/cache", "NUMBA_CACHE_DIR": "/numba", "SOME_ADDON_TOKEN": "secret"})
     assert env == {"PATH": "/bin", "HOME": "/home/artist", "CUDA_VISIBLE_DEVICES": "1", "LC_ALL": "C.UTF-8",
                    "NEUVOL_CACHE_DIR": "/cache", "NUMBA_CACHE_DIR": "/numba"}
+
+
+def test_a_worker_hands_work_to_the_thread_that_drives_it():
+    """WorkerJob.on_main: what the work hands over runs on the driving thread (in poll() and
+    wait()), its result or exception going back to the worker."""
+    seen = []
+
+    def record(x):
+        seen.append(threading.current_thread())
+        if x < 0:
+            raise ValueError("negative")
+        return 2 * x
+
+    def work(job):
+        doubled = job.on_main(record)(21)
+        try:
+            job.on_main(record)(-1)
+        except ValueError as e:
+            return doubled, str(e)
+
+    job = WorkerJob(work).start()
+    assert job.wait(interval=0.01) == (42, "negative")
+    assert seen == [threading.main_thread()] * 2
