@@ -98,8 +98,6 @@ def bake(settings: DisplaySettings) -> np.ndarray:
     scene = bpy.data.scenes.new("neuvol display lut")
     image = bpy.data.images.new("neuvol display lut", SIZE * SIZE, SIZE, float_buffer=True)
     shown = None
-    handle, path = tempfile.mkstemp(suffix=".png", prefix="neuvol-lut-")
-    os.close(handle)
     try:
         scene.display_settings.display_device = settings.display
         v = scene.view_settings
@@ -111,17 +109,18 @@ def bake(settings: DisplaySettings) -> np.ndarray:
         colours = _grid_colours().reshape(SIZE, SIZE * SIZE, 3)  # image rows: blue; columns: green, red
         rgba = np.concatenate([colours, np.ones(colours.shape[:2] + (1,))], axis=-1)
         image.pixels.foreach_set(np.ascontiguousarray(rgba, dtype=np.float32).ravel())
-        image.save_render(path, scene=scene)
-        shown = bpy.data.images.load(path)
-        shown.colorspace_settings.name = "Non-Color"  # the display values as written
-        pixels = np.empty(SIZE ** 3 * 4, dtype=np.float32)
-        shown.pixels.foreach_get(pixels)
+        with tempfile.TemporaryDirectory(prefix="neuvol-lut-") as folder:  # a scratch file, not data
+            path = os.path.join(folder, "lut.png")
+            image.save_render(path, scene=scene)
+            shown = bpy.data.images.load(path)
+            shown.colorspace_settings.name = "Non-Color"  # the display values as written
+            pixels = np.empty(SIZE ** 3 * 4, dtype=np.float32)
+            shown.pixels.foreach_get(pixels)
     finally:
         for block in (shown, image):
             if block is not None:
                 bpy.data.images.remove(block)
         bpy.data.scenes.remove(scene)
-        os.unlink(path)
     return pixels.reshape(SIZE, SIZE, SIZE, 4)[..., :3]
 
 
