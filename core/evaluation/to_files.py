@@ -37,7 +37,7 @@ def box_index_to_world(asset: Asset, dims: tuple[int, int, int]) -> np.ndarray:
 def write_decoded(asset: Asset, outputs: list[tuple[Path, float | None]], dims: tuple[int, int, int] | None = None,
                   *, dtype: str = "float32", normalised: bool = False, index_to_world: np.ndarray | None = None,
                   grid_name: str = DEFAULT_GRID, sampler=None,
-                  progress: Callable[[int, int], None] | None = None, write: Callable = write_volume) -> None:
+                  progress: Callable[[int, int], None] | None = None, write: Callable | None = None) -> None:
     """Decode the asset at each (file, time) and write the files (.raw, .npy, .vdb).
 
     normalised: values 0..1 over the source's range (what a Blender Principled Volume reads)
@@ -48,6 +48,7 @@ def write_decoded(asset: Asset, outputs: list[tuple[Path, float | None]], dims: 
     each file (`write_volume`; Blender's add-on hands it to the main thread, where OpenVDB is safe).
     """
     dims = tuple(int(d) for d in (dims or asset.dims))
+    write = write or write_volume
     outputs = [(Path(path), time) for path, time in outputs]
     check_outputs([path for path, _ in outputs])
     to_world = box_index_to_world(asset, dims) if index_to_world is None else np.asarray(index_to_world)
