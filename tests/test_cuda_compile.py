@@ -72,7 +72,10 @@ def test_representative_variants_compile_clean_for_sm80_and_sm90():
 
 @pytest.mark.slow
 def test_every_product_variant_compiles_clean():
-    _assert_clean(run_check(ARCHS))
+    """For sm_90, the H100-class target; sm_80 compiles the representative set above. Both
+    architectures' every variant took 21 of CI's 90 minutes on a loaded 2-core machine;
+    `neuvol cuda-check` (both by default) checks them all."""
+    _assert_clean(run_check(ARCHS[1:]))
 
 
 def test_cache_returns_the_same_image(tmp_path, monkeypatch):

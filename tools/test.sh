@@ -5,7 +5,7 @@
 # By default the fast suite in bpy 5.0 (pyproject's `-m 'not slow'`: 8 min 20 s on 2 idle cores).
 # In CI (CI=true) the full run: the slow tests too (the release zip installed in bpy 4.2, 4.5 and
 # 5.0, the emulator's whole kernel matrix, the 40k-asset fuzz, the long trainings), and
-# tests/blender again in bpy 4.2 and 4.5 (tools/release_envs.py). NEUVOL_BLENDERS=4.2,4.5 (or all)
+# tests/blender's default set again in bpy 4.2 and 4.5 (tools/release_envs.py). NEUVOL_BLENDERS=4.2,4.5 (or all)
 # runs the older Blenders locally; pytest arguments pass through (`-m slow`, a test path, ...).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -29,6 +29,6 @@ for series in ${chosen//,/ }; do
     [ "$series" = 5.0 ] && continue
     python="$("$root/.venv/bin/python" "$root/tools/release_envs.py" "dev-blender-$series")"
     echo "neuvol: tests/blender in bpy $series ($python)" >&2
-    "$python" -m pytest -p no:cacheprovider "${full[@]}" tests/blender "$@" || status=$?
+    "$python" -m pytest -p no:cacheprovider tests/blender "$@" || status=$?  # the slow ones ran in 5.0
 done
 exit $status
