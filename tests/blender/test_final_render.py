@@ -233,6 +233,16 @@ def uniform_asset(tmp_path) -> Path:
     return path
 
 
+def looking_down_at(obj, scene):
+    """The scene's camera: orthographic, 0.5 wide, 2 above the object, looking down -z."""
+    data = bpy.data.cameras.new("Camera")
+    data.type, data.ortho_scale = "ORTHO", 0.5
+    cam = bpy.data.objects.new("Camera", data)
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    cam.location = (*obj.matrix_world.translation.xy, obj.matrix_world.translation.z + 2.0)
+    return cam
+
 def test_a_native_volume_renders_through_a_collection_instance(blank, tmp_path):
     """Final Render Native inside a collection that only an instance shows (the collection itself
     excluded from the view layer): its frame is decoded and the engine renders it where the
@@ -251,12 +261,7 @@ def test_a_native_volume_renders_through_a_collection_instance(blank, tmp_path):
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "instanced.blend"))
     obj.neuvol.final_render = "native"
     assert smoke in obj.neuvol.decoded.users_collection  # beside its Empty: instanced with it
-    cam_data = bpy.data.cameras.new("Camera")
-    cam_data.type = "ORTHO"
-    cam_data.ortho_scale = 0.5
-    cam = bpy.data.objects.new("Camera", cam_data)
-    scene.collection.objects.link(cam)
-    scene.camera = cam
+    cam = looking_down_at(obj, scene)
     cycles(scene)
     scene.cycles.samples = 16
     scene.render.resolution_x = scene.render.resolution_y = 16
@@ -266,7 +271,6 @@ def test_a_native_volume_renders_through_a_collection_instance(blank, tmp_path):
         assert bpy.ops.render.render(write_still=True) == {"FINISHED"}
         return rendered(tmp_path / f"{name}.exr")[4:12, 4:12, 3].mean()
 
-    cam.location = (*obj.matrix_world.translation.xy, obj.matrix_world.translation.z + 2.0)
     direct = centre_alpha("direct")
     instancer = bpy.data.objects.new("Smoke instance", None)
     instancer.instance_type, instancer.instance_collection = "COLLECTION", smoke
@@ -293,13 +297,7 @@ def test_native_volumes_are_decoded_per_frame_and_match_beer_lambert(blank, tmp_
     decoded = obj.neuvol.decoded
     assert decoded is not None and decoded.type == "VOLUME" and not decoded.hide_render
     assert scene.world is not None  # Blender 5.0 renders VDB volumes invisible without one
-    cam_data = bpy.data.cameras.new("Camera")
-    cam_data.type = "ORTHO"
-    cam_data.ortho_scale = 0.5
-    cam = bpy.data.objects.new("Camera", cam_data)
-    scene.collection.objects.link(cam)
-    scene.camera = cam
-    cam.location = (*obj.matrix_world.translation.xy, obj.matrix_world.translation.z + 2.0)  # looking down -z
+    looking_down_at(obj, scene)
     cycles(scene)
     scene.cycles.samples = 64
     scene.render.resolution_x = scene.render.resolution_y = 16
