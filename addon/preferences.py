@@ -10,6 +10,7 @@ from ..core.util.choices import items
 from . import compat
 from .jobs import training_python
 from .package import ROOT_PACKAGE
+from .reporting import redraw
 from .render import glsl_backend
 from .scene.storage import EMBED_MAX_KB
 
@@ -73,10 +74,7 @@ class NEUVOL_OT_check_training_python(bpy.types.Operator):
         training_python.start_check(python, training_python.handed_modules())
 
         def redraw_until_done():
-            for window in bpy.context.window_manager.windows:
-                for area in window.screen.areas:
-                    if area.type == "PREFERENCES":
-                        area.tag_redraw()
+            redraw("PREFERENCES")
             return 0.5 if training_python.checking(python) else None
 
         bpy.app.timers.register(redraw_until_done, first_interval=0.5)

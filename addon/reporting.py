@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import functools
 
+import bpy
+
 from ..core.errors import NeuvolError
 
 _said: set[str] = set()
@@ -41,3 +43,12 @@ def reports_errors(method):
     def without_event(self, context):
         return guarded(self, lambda: method(self, context))
     return without_event
+
+
+def redraw(*area_types: str) -> None:
+    """Redraw every area of these types in every window: news from a timer or a worker shows."""
+    wm = bpy.context.window_manager
+    for window in wm.windows if wm is not None else ():
+        for area in window.screen.areas:
+            if area.type in area_types:
+                area.tag_redraw()

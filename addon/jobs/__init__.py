@@ -25,6 +25,7 @@ from typing import Callable
 import bpy
 
 from ...core.errors import NeuvolError
+from ..reporting import redraw
 from ..scene.objects import active_neural_object
 from .worker import JobError
 
@@ -154,7 +155,7 @@ def tick() -> float | None:
         report(kind, message)
         if kind == "INFO":
             _undo_push(f"{title}: done")
-    redraw()
+    redraw("VIEW_3D", "PROPERTIES", "STATUSBAR", "IMAGE_EDITOR")
     return INTERVAL if JOBS else None
 
 
@@ -184,14 +185,6 @@ def kill_all() -> None:
 
 
 # ----------------------------------------------------------------------------- UI plumbing
-
-
-def redraw() -> None:
-    wm = bpy.context.window_manager
-    for window in wm.windows if wm is not None else ():
-        for area in window.screen.areas:
-            if area.type in {"VIEW_3D", "PROPERTIES", "STATUSBAR", "IMAGE_EDITOR"}:
-                area.tag_redraw()
 
 
 def report(kind: str, message: str) -> None:

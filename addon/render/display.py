@@ -27,7 +27,7 @@ import bpy
 import gpu
 import numpy as np
 
-from ..reporting import notice_once
+from ..reporting import notice_once, redraw
 
 SIZE = 33
 """Grid points per axis (glsl/preview.frag's LUT_SIZE)."""
@@ -180,11 +180,7 @@ def _bake_due() -> None:
             notice_once(f"viewport preview: could not apply the {settings.view} view transform ({err})")
             _table(key, standard_lut())
     _due.clear()
-    wm = bpy.context.window_manager
-    for window in wm.windows if wm is not None else ():
-        for area in window.screen.areas:
-            if area.type == "VIEW_3D":
-                area.tag_redraw()
+    redraw("VIEW_3D")
 
 
 def unregister() -> None:

@@ -33,7 +33,7 @@ from ...core.asset.format import load_asset_bytes
 from ...core.paths import GLSL_DIR
 from ...core.train.snapshots import snapshot_path
 from ..jobs import job_of
-from ..reporting import notice_once
+from ..reporting import notice_once, redraw
 from ..scene.objects import is_neural
 from ..scene.placement import box_to_world
 from ..scene.scene_time import OFFSET_KEY, object_time
@@ -381,11 +381,7 @@ def _tick() -> float | None:
     prune()
     if not any(p.pending() for p in _previews.values()):
         return None
-    wm = bpy.context.window_manager
-    for window in wm.windows if wm is not None else ():
-        for area in window.screen.areas:
-            if area.type == "VIEW_3D":
-                area.tag_redraw()
+    redraw("VIEW_3D")
     return 0.2
 
 
