@@ -261,8 +261,45 @@ class Session:
         bpy.ops.wm.save_mainfile()
         return {**facts, "source": pattern.suffix}
 
+    def production(self):
+        """The volume as a production scene holds it: inside a collection that only a collection
+        instance shows, rendered with F12 (Cycles) as much as where it stands itself."""
+        bpy = self.bpy
+        scene = bpy.context.scene
+        obj = bpy.data.objects["fuel"]
+        obj.neuvol.final_render = "neural"
+        smoke = bpy.data.collections.new("Smoke")
+        scene.collection.children.link(smoke)
+        for collection in list(obj.users_collection):
+            collection.objects.unlink(obj)
+        smoke.objects.link(obj)
+        for other in [o for o in scene.objects if o.neuvol.is_neural and o is not obj] + [obj.neuvol.decoded]:
+            if other is not None:
+                other.hide_render = True
+        scene.render.engine = "CYCLES"
+        scene.cycles.samples = 1
+        scene.render.film_transparent = True
+        scene.render.resolution_x, scene.render.resolution_y = 64, 48
+
+        def f12(name):
+            scene.render.filepath = str(self.out / f"{name}.exr")
+            scene.render.image_settings.file_format = "OPEN_EXR"
+            check(bpy.ops.render.render(write_still=True) == {"FINISHED"}, f"F12 {name} failed")
+            return self.ext("core.render.image_files").load_exr(self.out / f"{name}.exr")[0][..., 3]
+
+        direct = f12("direct")
+        instancer = bpy.data.objects.new("Smoke instance", None)
+        instancer.instance_type, instancer.instance_collection = "COLLECTION", smoke
+        scene.collection.objects.link(instancer)
+        bpy.context.view_layer.layer_collection.children["Smoke"].exclude = True
+        instanced = f12("instanced")
+        check(direct.max() > 0.05 and abs(float(instanced.mean()) - float(direct.mean())) < 1e-3,
+              f"through the instance {instanced.mean():.4f}, directly {direct.mean():.4f}")
+        return {"alpha_direct": round(float(direct.mean()), 4), "alpha_instanced": round(float(instanced.mean()), 4)}
+
     def run(self) -> int:
-        for name in ("start", "install", "preferences", "raw", "vdb", "reload", "render", "decode", "sequence"):
+        for name in ("start", "install", "preferences", "raw", "vdb", "reload", "render", "decode", "sequence",
+                     "production"):
             self.step_name = name
             started = time.monotonic()
             try:

@@ -16,7 +16,7 @@ pytestmark = [pytest.mark.install, pytest.mark.slow]  # minutes per Blender: CI'
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parents[2] / "shared" / "data"
-STEPS = ["start", "install", "preferences", "raw", "vdb", "reload", "render", "decode", "sequence", "end"]
+STEPS = ["start", "install", "preferences", "raw", "vdb", "reload", "render", "decode", "sequence", "production", "end"]
 
 
 @pytest.mark.parametrize("series", SERIES)
